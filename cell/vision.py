@@ -35,6 +35,7 @@ def model_spec(recipe: Recipe) -> ModelSpec:
         fine_voxel_mm=recipe.sampling.fine_voxel,
         min_inlier_ratio=recipe.acceptance.min_inlier_ratio,
         max_free_space_violation=recipe.acceptance.max_free_space_violation,
+        max_hidden_behind=recipe.acceptance.max_hidden_behind,
         max_rmse_mm=recipe.acceptance.max_rmse,
         min_fitness=recipe.acceptance.min_fitness,
     )

@@ -51,6 +51,9 @@ FINE_TRIES = 2  # accepted quick poses given the full refinement, best first
 SAME_POSE_MM, SAME_POSE_DEG = 1.0, 1.0
 OVERSIZE_RATIO = 1.3  # a footprint beyond 1.3 x the largest model diameter cannot be one part
 NOISY_SENSOR_MM, NOISY_SMOOTH_PX = 1.0, 5  # depth noise above which segments are classified smoothed
+# The surface returns used for fitting keep this far from the outline: mixed pixels of a smeared
+# tall step (2 mm sigma) pull the fit (a bracket on its side came out 1.4 mm / 1.8 deg off).
+CORE_ERODE_PX, NOISY_CORE_ERODE_PX = 2, 5
 MAX_EDGE_OBSERVATIONS = 6000  # keeps the fine stage bounded on clutter
 
 
@@ -150,6 +153,12 @@ def segment_scene(
     pts, idx = preprocess.crop_to_roi(pts_cam[above], T_base_camera, params.roi_min, params.roi_max)
     pix = preprocess.pixel_indices(pts_cam[above[idx]], camera)
     t = timer.add("crop", t)
+    cam_depth = np.asarray(depth, dtype=np.float64)
+    noise_mm = preprocess.estimate_depth_noise(cam_depth)
+    if noise_mm > NOISY_SENSOR_MM:
+        dense = preprocess.dense_returns(pix, cam_depth.shape)
+        pts, pix = pts[dense], pix[dense]
+    t = timer.add("noise", t)
 
     centroids, voxel_of = preprocess.voxel_grid(pts, params.voxel_mm)
     t = timer.add("voxel", t)
@@ -164,7 +173,6 @@ def segment_scene(
     pixel_label = label[voxel_of]
     segments = []
     seg_images = []
-    cam_depth = np.asarray(depth, dtype=np.float64)
     # a cluster larger than any model is touching parts (or clutter): split it in the image
     pieces: list[tuple[int, np.ndarray, np.ndarray | None, int]] = []
     for k, c in enumerate(clusters):
@@ -175,7 +183,6 @@ def segment_scene(
         for j, part in enumerate(parts):
             others = np.concatenate([q for i, q in enumerate(parts) if i != j]) if len(parts) > 1 else None
             pieces.append((k, part, others, len(c) if len(parts) == 1 else len(part)))
-    noise_mm = preprocess.estimate_depth_noise(cam_depth)
     for _k, part_pix, others, n_points in pieces:
         built = build_segment(len(segments), part_pix, others, n_points, cam_depth, camera, T_base_camera, plane, params,
                               noise_mm)
@@ -211,10 +218,10 @@ def build_segment(
     others: pixels of touching pieces, where this segment's outline cannot be observed.
     noise_mm: the frame's depth noise; above NOISY_SENSOR_MM pixels are classified smoothed.
     """
-    smooth = NOISY_SMOOTH_PX if noise_mm > NOISY_SENSOR_MM else 0
+    noisy = noise_mm > NOISY_SENSOR_MM
     seg_img = preprocess.segment_image(
         depth, camera, T_base_camera, plane, pixels, jump_mm=params.plane_distance_mm, exclude=others,
-        smooth_px=smooth,
+        smooth_px=NOISY_SMOOTH_PX if noisy else 0, erode_px=NOISY_CORE_ERODE_PX if noisy else CORE_ERODE_PX,
     )
     edges = seg_img.edges
     if len(edges.points) > MAX_EDGE_OBSERVATIONS:
@@ -293,15 +300,37 @@ def _footprint_extent(points: np.ndarray, plane: Plane) -> float:
 
 
 NOISE_TOLERANCE_SIGMAS = 3.0  # depth inliers within 3 sigma of the measured noise (at least the param)
-# The outline limits do not grow with the noise. Tried: error limit half the noise, coverage gate
-# the noise; at 1.5 mm noise that accepted 3 of 100 brackets flipped or 1.5 mm off, whose outline
-# agreed better than the true pose's (the tell was model surface behind what the camera saw).
 EDGE_HEIGHT_STEPS = 2.0  # outline lower than 2 x the belt-removal height cannot show as an edge
-NOISE_RMSE_SIGMAS = 2.5  # segment rmse allowed up to 2.5 sigma of a surface point (at least the recipe's)
+NOISE_RMSE_SIGMAS = 3.2  # segment rmse allowed up to 3.2 sigma of a surface point (at least the recipe's);
+# true poses of brackets at 1.5 mm noise measured 2.3-3 sigma, mixed pixels along the tall flange
 
 
-def _verify(model, T, T_base_camera, depth, camera, segment, params, plane=None, noise=None, blocked=None):
+# A noisy sensor's outline (mixed pixels smeared over ~2 mm at 1.5 mm noise) is neither as sharp
+# nor as complete as the limits for a fine sensor assume: measured at the true poses, the across-edge
+# error is 0.45-0.66 mm and coverage within 1 mm 0.3-0.9. Above NOISY_SENSOR_MM the limits widen
+# to what the true poses show; what keeps a flipped pose out there is the model lying behind the
+# part's own observed surface (recipe max_hidden_behind), not the outline.
+NOISY_EDGE_ERROR_SIGMAS = 0.47  # silhouette error limit 0.7 mm at 1.5 mm noise
+NOISY_COVERAGE_GATE_SIGMAS = 1.33  # an outline sample is covered by an edge within 2 mm
+NOISY_MIN_COVERAGE = 0.6
+
+
+def _outline_limits(params: DetectParams, noise: SensorNoise) -> tuple[float, float, float]:
+    """Silhouette error limit, minimum coverage and coverage gate for this sensor."""
+    if noise.depth_mm <= NOISY_SENSOR_MM:
+        return params.max_silhouette_error_mm, params.min_silhouette_coverage, 1.0
+    return (
+        max(params.max_silhouette_error_mm, NOISY_EDGE_ERROR_SIGMAS * noise.depth_mm),
+        min(params.min_silhouette_coverage, NOISY_MIN_COVERAGE),
+        max(1.0, NOISY_COVERAGE_GATE_SIGMAS * noise.depth_mm),
+    )
+
+
+def _verify(model, fit, T_base_camera, depth, camera, segment, params, plane=None, noise=None, blocked=None):
+    """Verify a refined pose (fit: a fine.FineResult, or a bare 4x4 pose, as for a known truth)."""
     noise = noise or SensorNoise()
+    max_edge_error, min_coverage, coverage_gate = _outline_limits(params, noise)
+    T = fit if isinstance(fit, np.ndarray) else fit.T_base_part
     return verify.verify(
         model,
         T,
@@ -312,13 +341,17 @@ def _verify(model, T, T_base_camera, depth, camera, segment, params, plane=None,
         max(params.depth_tolerance_mm, NOISE_TOLERANCE_SIGMAS * noise.depth_mm),
         params.max_truncation,
         segment.edges,
-        params.max_silhouette_error_mm,
-        params.min_silhouette_coverage,
+        max_edge_error,
+        min_coverage,
         edge_band_px=noise.edge_band_px,
         plane=plane,
         rmse_floor_mm=NOISE_RMSE_SIGMAS * noise.surface_mm,
         blocked=blocked,
         min_edge_height_mm=EDGE_HEIGHT_STEPS * params.plane_distance_mm,
+        coverage_gate_mm=coverage_gate,
+        max_support_gap_mm=params.max_support_gap_mm,
+        rotation_sigma_deg=None if isinstance(fit, np.ndarray) else float(np.degrees(np.max(fit.sigma_mm[:3]))),
+        max_rotation_sigma_deg=params.max_rotation_sigma_deg,
     )
 
 
@@ -360,7 +393,7 @@ def _disambiguate(best, segment, depth, camera, T_base_camera, params, plane, no
         r = fine.refine(segment.surface, segment.edges, best.model, best.T_base_part @ S, T_base_camera, FINE_GATES, 10)
         if coarse.same_pose(r.T_base_part, best.T_base_part, best.model.symmetry_group, SAME_POSE_MM, SAME_POSE_DEG):
             continue  # the refinement went back: the data decide
-        v = _verify(best.model, r.T_base_part, T_base_camera, depth, camera, segment, params, plane, noise, blocked)
+        v = _verify(best.model, r, T_base_camera, depth, camera, segment, params, plane, noise, blocked)
         twin = Candidate(best.model, r.T_base_part, v, "near-symmetry", r)
         twins.append(twin)
         if not v.accepted or twin.quality < best.quality - AMBIGUITY_MARGIN:
@@ -436,7 +469,7 @@ def match_segment(
         nonlocal t
         r = fine.refine(segment.surface, segment.edges, model, T, T_base_camera, gates, 10)
         t = timer.add("fine", t)
-        verdict = _verify(model, r.T_base_part, T_base_camera, depth, camera, segment, params, plane, noise, blocked)
+        verdict = _verify(model, r, T_base_camera, depth, camera, segment, params, plane, noise, blocked)
         t = timer.add("verify", t)
         return Candidate(model, r.T_base_part, verdict, source, r)
 
@@ -464,7 +497,7 @@ def match_segment(
             if any(coarse.same_pose(r.T_base_part, d, model.symmetry_group, SAME_POSE_MM, SAME_POSE_DEG) for d in done):
                 continue
             done.append(r.T_base_part)
-            verdict = _verify(model, r.T_base_part, T_base_camera, depth, camera, segment, params, plane, noise, blocked)
+            verdict = _verify(model, r, T_base_camera, depth, camera, segment, params, plane, noise, blocked)
             t = timer.add("verify", t)
             cand = Candidate(model, r.T_base_part, verdict, h.source, r)
             candidates.append(cand)

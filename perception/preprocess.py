@@ -48,6 +48,31 @@ def crop_to_roi(
     return points[inside], inside
 
 
+def dense_returns(
+    pixels: np.ndarray, shape: tuple[int, int], window_px: int = 5, min_share: float = 0.5, regrow_px: int = 2
+) -> np.ndarray:
+    """Which of these pixels (flat indices, -1 = none) lie in a dense patch of them.
+
+    With depth noise of the order of the belt-removal height (1.5 mm sigma against 1.5 mm), a sixth
+    of the belt's returns survive the cut, scattered; clustered, they join the parts into segments
+    of 200+ mm. A part's top face is nearly solid. Keep the pixels whose window is at least
+    `min_share` filled, then regrow `regrow_px` into the other survivors so corners and thin edges
+    of the part, whose windows are half belt, come back.
+    """
+    h, w = shape
+    valid = pixels >= 0
+    mask = np.zeros(h * w, dtype=bool)
+    mask[pixels[valid]] = True
+    mask = mask.reshape(h, w)
+    share = ndimage.uniform_filter(mask.astype(np.float32), window_px, mode="constant")
+    core = mask & (share >= min_share)
+    if regrow_px > 0:
+        core = mask & ndimage.binary_dilation(core, np.ones((3, 3), dtype=bool), iterations=regrow_px)
+    keep = np.zeros(len(pixels), dtype=bool)
+    keep[valid] = core.ravel()[pixels[valid]]
+    return keep
+
+
 def voxel_grid(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """Centroid per occupied voxel and, for every input point, the index of its voxel.
 

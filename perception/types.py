@@ -38,6 +38,7 @@ class ModelSpec:
     fine_voxel_mm: float = 1.0
     min_inlier_ratio: float = 0.8
     max_free_space_violation: float = 0.05
+    max_hidden_behind: float = 0.03
     max_rmse_mm: float = 0.5
     min_fitness: float = 0.5
 
@@ -101,6 +102,11 @@ class DetectParams:
     max_truncation: float = 0.02  # share of the model silhouette allowed outside the image
     max_silhouette_error_mm: float = 0.5  # robust across-edge distance, outline to model
     min_silhouette_coverage: float = 0.8  # share of the model silhouette the camera saw as edges
+    # a part rests on the belt: its lowest point within this of the fitted plane (inf: not checked)
+    max_support_gap_mm: float = 1.5
+    # the fit's own 1-sigma rotation uncertainty (from its normal matrix, ~5-10x optimistic as the
+    # noise is correlated): a pose the data holds this loosely slid along a weak direction
+    max_rotation_sigma_deg: float = 0.15
 
 
 @dataclass(frozen=True, eq=False)

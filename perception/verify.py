@@ -7,7 +7,10 @@ camera at the candidate pose and comparing per pixel with what the camera measur
 - free-space violation: the camera saw *farther* than the model surface, i.e. it looked through
   material the model claims is there. One such pixel is hard evidence against the pose;
 - occluded: something is in front of the model (counted against the inlier ratio, so a heavily
-  occluded part is not picked before a fully visible one).
+  occluded part is not picked before a fully visible one). When that something is not another
+  segment (`blocked`), it is the part's own surface: the model then lies behind what the camera saw
+  of the part (hidden_behind_ratio), which a flip about a near-symmetry does and the true pose does
+  only in the noise tail.
 Pixels next to rendered depth discontinuities are left out: there, sub-pixel pose error and the
 sensor's mixed pixels decide the outcome, not the pose.
 Depth agreement is blind to small in-plane errors of flat parts (a plate 2 mm off still agrees on
@@ -93,6 +96,7 @@ def compare_depth(
     tolerance_mm: float,
     edge_band_px: int = 1,
     plane_camera: Plane | None = None,
+    blocked: np.ndarray | None = None,
 ) -> dict[str, float]:
     """Per-pixel agreement of a rendering with the observed depth image (NaN = no return).
 
@@ -104,6 +108,8 @@ def compare_depth(
     is behind it, while a wrong pose that claims material where the camera saw the belt farther
     in is still counted against.
     Without the plane the band is not widened.
+    blocked: (H, W) bool, the pixels of other segments; an occluded pixel elsewhere counts as the
+    part's own surface in front of the model (hidden_behind_ratio).
     """
     R = rendering.depth
     h, w = R.shape
@@ -131,10 +137,12 @@ def compare_depth(
             step[:, 1:] |= jump
             step[:, :-1] |= jump
     observed = np.full((h, w), np.nan)
+    others = np.zeros((h, w), dtype=bool)
     if iu1 > iu0 and iv1 > iv0:
-        observed[iv0 - rendering.v0 : iv1 - rendering.v0, iu0 - rendering.u0 : iu1 - rendering.u0] = depth[
-            iv0:iv1, iu0:iu1
-        ]
+        window = (slice(iv0 - rendering.v0, iv1 - rendering.v0), slice(iu0 - rendering.u0, iu1 - rendering.u0))
+        observed[window] = depth[iv0:iv1, iu0:iu1]
+        if blocked is not None:
+            others[window] = blocked[iv0:iv1, iu0:iu1]
     if edge_band_px > 1 and plane_camera is not None and step.any():
         square = np.ones((3, 3), dtype=bool)  # diagonal neighbours are as close to an edge
         band = ndimage.binary_dilation(step, square, iterations=edge_band_px - 1) & ~step
@@ -154,12 +162,14 @@ def compare_depth(
     n_seen = int(seen.sum())
     diff = (observed - R)[seen]
     inl = np.abs(diff) <= tolerance_mm
+    in_front = diff < -tolerance_mm
     n_core = int(core.sum())
     scores = {
         "visible_pixels": float(n_seen),
         "inlier_ratio": float(inl.mean()) if n_seen else 0.0,
         "free_space_violation": float((diff > tolerance_mm).mean()) if n_seen else 1.0,
-        "occluded_ratio": float((diff < -tolerance_mm).mean()) if n_seen else 0.0,
+        "occluded_ratio": float(in_front.mean()) if n_seen else 0.0,
+        "hidden_behind_ratio": float((in_front & ~others[seen]).mean()) if n_seen else 0.0,
         "missing_ratio": 1.0 - n_seen / n_core if n_core else 1.0,
         "depth_rmse_mm": float(np.sqrt(np.mean(diff[inl] ** 2))) if inl.any() else float("inf"),
         "truncation": float(truncation),
@@ -190,6 +200,7 @@ def silhouette_agreement(
     camera: Camera | None = None,
     plane: Plane | None = None,
     min_edge_height_mm: float = 0.0,
+    coverage_gate_mm: float = 1.0,
 ) -> dict[str, float]:
     """How well the observed outline matches the model's silhouette at the pose.
 
@@ -199,7 +210,7 @@ def silhouette_agreement(
     agreement alone accepts a plate shifted by 2 mm (2 % of its area sees belt); its outline is
     then 1-2 mm off, which this catches.
     silhouette_coverage: share of the model's outer silhouette (where it borders the background,
-    next to a clearly visible face) with an observed edge point within 1 mm, so a model feature
+    next to a clearly visible face) with an observed edge point within coverage_gate_mm, so a model feature
     the scene does not show, a hole in a plate without holes, counts against the pose.
     blocked (with camera): (H, W) bool image of the pixels where something other than this
     segment stands above the belt (a touching neighbour, an occluder). Outline that borders such
@@ -230,7 +241,7 @@ def silhouette_agreement(
     if blocked is not None and camera is not None and outer.any():
         outer &= ~_borders_blocked(e, m, plus, T_base_part, T_base_camera, blocked, camera)
     d_back, _ = (
-        cKDTree(b).query(e[outer], distance_upper_bound=COVERAGE_GATE_MM) if outer.any() else (np.zeros(0), None)
+        cKDTree(b).query(e[outer], distance_upper_bound=coverage_gate_mm) if outer.any() else (np.zeros(0), None)
     )
     return {
         "silhouette_error_mm": float(1.4826 * np.median(across)) if ok.any() else float("inf"),
@@ -239,7 +250,6 @@ def silhouette_agreement(
     }
 
 
-COVERAGE_GATE_MM = 1.0  # a model outline sample is covered by an observed edge this close
 BLOCKED_PROBE_PX = (2.0, 4.0)  # where beyond the outline a touching neighbour would show
 
 
@@ -266,6 +276,8 @@ def judge(
     max_silhouette_error_mm: float = np.inf,
     min_silhouette_coverage: float = 0.0,
     rmse_floor_mm: float = 0.0,
+    max_support_gap_mm: float = np.inf,
+    max_rotation_sigma_deg: float = np.inf,
 ) -> Verdict:
     """Accept only if every threshold of the recipe holds; the reason names each failed one.
 
@@ -282,6 +294,20 @@ def judge(
     if scores["free_space_violation"] > spec.max_free_space_violation:
         failures.append(
             f"free-space violation {scores['free_space_violation']:.3f} > {spec.max_free_space_violation:.3f}"
+        )
+    gap = scores.get("support_gap_mm", 0.0)
+    if gap < -max_support_gap_mm:
+        failures.append(f"model below the belt by {-gap:.1f} mm")
+    elif gap > max_support_gap_mm:
+        failures.append(f"model above the belt by {gap:.1f} mm")
+    if scores.get("rotation_sigma_deg", 0.0) > max_rotation_sigma_deg:
+        failures.append(
+            f"pose weakly held by the data: rotation sigma {scores['rotation_sigma_deg']:.2f} deg > "
+            f"{max_rotation_sigma_deg:.2f} deg"
+        )
+    if scores.get("hidden_behind_ratio", 0.0) > spec.max_hidden_behind:
+        failures.append(
+            f"model behind the observed surface {scores['hidden_behind_ratio']:.3f} > {spec.max_hidden_behind:.3f}"
         )
     if scores["rmse_mm"] > max_rmse:
         failures.append(f"rmse {scores['rmse_mm']:.3f} mm > {max_rmse:.3f} mm")
@@ -322,11 +348,18 @@ def verify(
     rmse_floor_mm: float = 0.0,
     blocked: np.ndarray | None = None,
     min_edge_height_mm: float = 0.0,
+    coverage_gate_mm: float = 1.0,
+    max_support_gap_mm: float = np.inf,
+    rotation_sigma_deg: float | None = None,
+    max_rotation_sigma_deg: float = np.inf,
 ) -> Verdict:
     """Render, compare, fit and judge one candidate pose.
 
     plane: the belt in the base frame; with edge_band_px > 1 it lets compare_depth tell mixed
-    pixels at depth steps from see-through. blocked: see silhouette_agreement.
+    pixels at depth steps from see-through, and the pose must rest on it within
+    max_support_gap_mm (support_gap). blocked: see silhouette_agreement.
+    rotation_sigma_deg: the fine fit's 1-sigma rotation uncertainty, judged against
+    max_rotation_sigma_deg.
     """
     T_camera_part = invert(T_base_camera) @ T_base_part
     plane_camera = None
@@ -334,12 +367,31 @@ def verify(
         n_cam = T_base_camera[:3, :3].T @ plane.normal
         plane_camera = Plane(n_cam, plane.d + float(plane.normal @ T_base_camera[:3, 3]))
     rendering = render_model(model, T_camera_part, camera)
-    scores = compare_depth(rendering, depth, camera, tolerance_mm, edge_band_px, plane_camera)
+    scores = compare_depth(rendering, depth, camera, tolerance_mm, edge_band_px, plane_camera, blocked)
     scores.update(segment_fit(model, T_base_part, segment_points_base, tolerance_mm))
+    if rotation_sigma_deg is not None:
+        scores["rotation_sigma_deg"] = rotation_sigma_deg
+    if plane is not None:
+        scores["support_gap_mm"] = support_gap(model, T_base_part, plane)
     if edges is not None:
         scores.update(silhouette_agreement(model, T_base_part, T_base_camera, edges, blocked=blocked, camera=camera,
-                                           plane=plane, min_edge_height_mm=min_edge_height_mm))
+                                           plane=plane, min_edge_height_mm=min_edge_height_mm,
+                                           coverage_gate_mm=coverage_gate_mm))
     verdict = judge(
-        scores, model.spec, max_truncation, max_silhouette_error_mm, min_silhouette_coverage, rmse_floor_mm
+        scores, model.spec, max_truncation, max_silhouette_error_mm, min_silhouette_coverage, rmse_floor_mm,
+        max_support_gap_mm=max_support_gap_mm, max_rotation_sigma_deg=max_rotation_sigma_deg,
     )
     return dataclasses.replace(verdict, rendering=rendering)
+
+
+def support_gap(model: PartModel, T_base_part: np.ndarray, plane: Plane) -> float:
+    """Height (mm) of the model's lowest point above the belt at this pose; negative below it.
+
+    A part rests on the belt, so its lowest point is on it (the belt plane is fitted from ~10^5
+    returns, far finer than any one pose). A pose that sinks material into the belt is impossible
+    however well its visible surface agrees: an L-bracket turned upside down about its base keeps
+    the base where it was and hides the flange under the belt, where the camera cannot see it
+    missing. One that floats has slid along a biased surface (a bracket on its side seen through
+    2 mm of edge smear came out 4 mm off, 2 mm high) or lies on something else.
+    """
+    return float(plane.signed_distance(transform_points(T_base_part, model.vertices)).min())

@@ -1,6 +1,6 @@
 """A noisy sensor (the benchmark's time-of-flight profile: 1.5 mm depth noise, 2 mm edge smear):
-the outline is taken from smoothed heights, and what cannot be told is rejected, never accepted
-wrong."""
+the outline is taken from smoothed heights, scattered belt returns are dropped before clustering,
+and what cannot be told is rejected, never accepted wrong."""
 
 from __future__ import annotations
 
@@ -46,13 +46,18 @@ def test_a_noisy_outline_stays_on_the_true_silhouette(holder, index):
     assert raw > smoothed
 
 
-def test_time_of_flight_parts_are_found_or_rejected_never_wrong(holder):
-    outcomes = []
-    for index in range(6):
-        scene = pb.make_scene(index, "single", holder, "tof", seed=2)
+@pytest.mark.parametrize("seed", [2, 3, 4])
+def test_time_of_flight_blanks_are_found_and_nothing_is_accepted_wrong(holder, seed):
+    """Blanks at 1.5 mm noise are found within 1 mm / 1 deg; a bracket may be rejected (on its
+    side its narrow faces are mostly smeared edge) but never accepted wrong."""
+    outcomes = {}
+    for index in range(4):
+        scene = pb.make_scene(index, "single", holder, "tof", seed=seed)
         result = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models,
                           pb.DETECT_PARAMS)
         dets = [(d.part_name, d.T_base_part) for d in result.detections]
-        outcomes += [o for _, o, *_ in pb.score_scene(scene, dets, holder)["per_part"]]
-    assert "accepted_wrong" not in outcomes, outcomes
-    assert len(outcomes) == 6
+        for name, outcome, *_ in pb.score_scene(scene, dets, holder)["per_part"]:
+            outcomes.setdefault(name, []).append(outcome)
+    assert "accepted_wrong" not in sum(outcomes.values(), []), outcomes
+    assert outcomes["blank_100x100x5"] == ["success"] * len(outcomes["blank_100x100x5"]), outcomes
+    assert len(outcomes["blank_100x100x5"]) >= 1

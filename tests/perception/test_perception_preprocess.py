@@ -13,6 +13,7 @@ from perception_scenes import (
     part_object,
     resting_pose,
 )
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from perception import preprocess
@@ -67,6 +68,31 @@ def test_plane_removal_removes_the_belt(seed):
     left = preprocess.remove_plane(pts, plane, 1.5)
     assert len(left) == len(part)
     assert np.all(left[:, 2] > 4.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_scattered_belt_returns_are_dropped_and_a_solid_part_kept_whole(seed):
+    """1.5 mm noise against the 1.5 mm belt cut: a sixth of the belt survives, scattered."""
+    rng = np.random.default_rng(seed)
+    h, w = 300, 400
+    scatter = np.flatnonzero(rng.random(h * w) < 0.16)
+    vv, uu = np.mgrid[100:160, 150:230]  # a solid part, 60 x 80 px, corners included
+    part = (vv * w + uu).ravel()
+    pixels = np.unique(np.concatenate([scatter, part, [-1]]))
+    keep = preprocess.dense_returns(pixels, (h, w))
+    kept = set(pixels[keep].tolist())
+    assert set(part.tolist()) <= kept  # every part pixel, the corners too
+    far = np.setdiff1d(scatter, part)
+    v, u = np.divmod(far, w)
+    away = far[(np.abs(v - 130) > 40) | (np.abs(u - 190) > 50)]  # belt returns well clear of the part
+    survivors = away[np.isin(away, pixels[keep])]
+    assert len(survivors) < 0.005 * len(away)  # of the 16 % that passed the belt cut
+    # ... and those are specks, far below a cluster's minimum size
+    speck = np.zeros(h * w, dtype=bool)
+    speck[survivors] = True
+    labels, n = ndimage.label(speck.reshape(h, w), np.ones((3, 3)))
+    assert n == 0 or np.bincount(labels.ravel())[1:].max() < 30
+    assert not keep[pixels == -1].any()
 
 
 def test_expected_plane_guards_against_a_large_part_top():

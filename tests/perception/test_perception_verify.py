@@ -160,3 +160,56 @@ def test_stereo_bracket_on_its_side_passes_and_wrong_poses_still_fail(models, mo
         "turned 3 deg": _about(T, (0, 0, 1), 3.0),
     }.items():
         assert not check(Tw).accepted, what
+
+
+def test_a_pose_must_rest_on_the_belt(models):
+    sc = demo_scene(BRACKET.name, 7, "structured_light")
+    T = sc.T_base_part
+    seg = segment_scene(sc.points_camera, sc.depth, CAMERA, T_BASE_CAMERA, DEMO_PARAMS, BELT).segments[0]
+
+    def check(Tc):
+        return verify(models[BRACKET.name], Tc, T_BASE_CAMERA, sc.depth, CAMERA, seg.surface, TOL, 0.02, seg.edges,
+                      DEMO_PARAMS.max_silhouette_error_mm, DEMO_PARAMS.min_silhouette_coverage, plane=BELT,
+                      max_support_gap_mm=DEMO_PARAMS.max_support_gap_mm)
+
+    ok = check(T)
+    assert ok.accepted, ok.reason
+    assert abs(ok.scores["support_gap_mm"]) < 0.1
+    # upside down about the base: the base stays where it was, the flange goes under the belt,
+    # where the camera cannot see it missing
+    upside_down = check(_about(T, (0, 1, 0), 180.0, (0.0, 0.0, 2.5)))
+    assert not upside_down.accepted
+    assert "model below the belt by 35.0 mm" in upside_down.reason
+    lifted = check(T @ pose(t=(0.0, 0.0, 3.0)))
+    assert "model above the belt by 3.0 mm" in lifted.reason
+
+
+def test_a_pose_the_data_holds_loosely_is_rejected_by_name():
+    from perception.types import ModelSpec
+    from perception.verify import judge
+
+    scores = {"visible_pixels": 5000.0, "inlier_ratio": 0.98, "free_space_violation": 0.0, "rmse_mm": 0.1,
+              "fitness": 0.99, "truncation": 0.0, "hidden_behind_ratio": 0.0}
+    spec = ModelSpec(name="p", mesh_path=BRACKET.mesh_path)
+    assert judge({**scores, "rotation_sigma_deg": 0.05}, spec, 0.02, max_rotation_sigma_deg=0.15).accepted
+    loose = judge({**scores, "rotation_sigma_deg": 0.22}, spec, 0.02, max_rotation_sigma_deg=0.15)
+    assert not loose.accepted
+    assert loose.reason == "pose weakly held by the data: rotation sigma 0.22 deg > 0.15 deg"
+    behind = judge({**scores, "hidden_behind_ratio": 0.06}, spec, 0.02)
+    assert behind.reason == "model behind the observed surface 0.060 > 0.030"
+
+
+def test_own_surface_in_front_of_the_model_counts_as_hidden_behind_and_a_neighbour_does_not():
+    from perception.types import Camera
+    from perception.verify import Rendering, compare_depth
+
+    camera = Camera(20, 20, 100.0, 100.0, 10.0, 10.0)
+    rendering = Rendering(0, 0, np.full((20, 20), 100.0), np.ones((20, 20)))
+    observed = np.full((20, 20), 100.0)
+    observed[:10] = 95.0  # the top half seen 5 mm in front of the model
+    neighbour = np.zeros((20, 20), dtype=bool)
+    neighbour[:5] = True  # ... a quarter of it is another segment
+    scores = compare_depth(rendering, observed, camera, 1.5, blocked=neighbour)
+    assert scores["occluded_ratio"] == pytest.approx(0.5)
+    assert scores["hidden_behind_ratio"] == pytest.approx(0.25)
+    assert compare_depth(rendering, observed, camera, 1.5)["hidden_behind_ratio"] == pytest.approx(0.5)
