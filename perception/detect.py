@@ -349,9 +349,10 @@ def _verify(model, fit, T_base_camera, depth, camera, segment, params, plane=Non
         blocked=blocked,
         min_edge_height_mm=EDGE_HEIGHT_STEPS * params.plane_distance_mm,
         coverage_gate_mm=coverage_gate,
-        max_support_gap_mm=params.max_support_gap_mm,
+        max_support_gap_mm=max(params.max_support_gap_mm, SUPPORT_GAP_SIGMAS * noise.depth_mm),
         rotation_sigma_deg=None if isinstance(fit, np.ndarray) else float(np.degrees(np.max(fit.sigma_mm[:3]))),
         max_rotation_sigma_deg=params.max_rotation_sigma_deg,
+        max_rest_tilt_deg=params.max_rest_tilt_deg + REST_TILT_DEG_PER_MM * noise.depth_mm,
     )
 
 
@@ -369,14 +370,8 @@ def _surroundings(
     return (slice(v0, v1), slice(u0, u1)), mask, ndimage.binary_dilation(mask, iterations=reach_px)
 
 
-def _has_neighbour(pixels: np.ndarray, blocked: np.ndarray | None, reach_px: int) -> bool:
-    """Does another segment's foreground come within reach_px of these pixels?"""
-    if blocked is None or len(pixels) == 0 or not blocked.any():
-        return False
-    window, _, grown = _surroundings(pixels, blocked.shape, reach_px)
-    return bool(blocked[window][grown].any())
-
-
+SUPPORT_GAP_SIGMAS = 1.0
+REST_TILT_DEG_PER_MM = 0.3  # tilt allowed per mm of depth noise on top of the param
 AMBIGUITY_MARGIN = 0.01  # quality a pose must beat its near-symmetric twin by to be told from it
 
 
@@ -433,12 +428,10 @@ def match_segment(
     blocked = None
     if foreground_labels is not None:
         blocked = (foreground_labels != 0) & (foreground_labels != segment.index + 1)
-    if noise is not None and noise.edge_band_px > 1 and _has_neighbour(segment.pixels, blocked, noise.edge_band_px + 4):
-        # a touching neighbour: its outline and mixed pixels bias the fine fit (a thin bracket on
-        # its side came out 1.2 deg off), and the band would hide that; check every pixel here
-        # (measured again with only the first ring left out: 2 of 47 stereo clutter parts were
-        # accepted 1.0-1.2 deg off)
-        noise = SensorNoise(noise.depth_mm, 1, noise.surface_block_px)
+    # Next to a touching neighbour the fine fit can come out biased (a bracket on its side rolled
+    # 1.0-1.2 deg about its long axis in stereo clutter). That used to be kept out by checking every
+    # pixel there, without the edge band, which rejected 18 % of stereo clutter parts that were
+    # right; the rest checks (lying flat on a face, resting on the belt) now catch the roll itself.
     extent = _footprint_extent(segment.points, plane)
     largest = max((m.diameter for m in models), default=0.0)
     if extent > OVERSIZE_RATIO * largest:

@@ -103,10 +103,12 @@ class DetectParams:
     max_silhouette_error_mm: float = 0.5  # robust across-edge distance, outline to model
     min_silhouette_coverage: float = 0.8  # share of the model silhouette the camera saw as edges
     # a part rests on the belt: its lowest point within this of the fitted plane (inf: not checked)
-    max_support_gap_mm: float = 1.5
+    max_support_gap_mm: float = 0.5
     # the fit's own 1-sigma rotation uncertainty (from its normal matrix, ~5-10x optimistic as the
     # noise is correlated): a pose the data holds this loosely slid along a weak direction
     max_rotation_sigma_deg: float = 0.15
+    # and lies flat on one of its faces: tilt from the nearest (plus 0.3 deg per mm of noise)
+    max_rest_tilt_deg: float = 0.5
 
 
 @dataclass(frozen=True, eq=False)

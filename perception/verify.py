@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 
 from perception.fine import outline_sides, silhouette_edges
 from perception.geometry import invert, project, transform_points
-from perception.models import mesh_scene
+from perception.models import mesh_scene, rest_facet_normals
 from perception.types import Camera, EdgeObservations, ModelSpec, PartModel, Plane
 
 MIN_VISIBLE_PIXELS = 100
@@ -278,6 +278,7 @@ def judge(
     rmse_floor_mm: float = 0.0,
     max_support_gap_mm: float = np.inf,
     max_rotation_sigma_deg: float = np.inf,
+    max_rest_tilt_deg: float = np.inf,
 ) -> Verdict:
     """Accept only if every threshold of the recipe holds; the reason names each failed one.
 
@@ -300,6 +301,8 @@ def judge(
         failures.append(f"model below the belt by {-gap:.1f} mm")
     elif gap > max_support_gap_mm:
         failures.append(f"model above the belt by {gap:.1f} mm")
+    if scores.get("rest_tilt_deg", 0.0) > max_rest_tilt_deg:
+        failures.append(f"lies on no face: tilted {scores['rest_tilt_deg']:.2f} deg > {max_rest_tilt_deg:.2f} deg")
     if scores.get("rotation_sigma_deg", 0.0) > max_rotation_sigma_deg:
         failures.append(
             f"pose weakly held by the data: rotation sigma {scores['rotation_sigma_deg']:.2f} deg > "
@@ -352,12 +355,13 @@ def verify(
     max_support_gap_mm: float = np.inf,
     rotation_sigma_deg: float | None = None,
     max_rotation_sigma_deg: float = np.inf,
+    max_rest_tilt_deg: float = np.inf,
 ) -> Verdict:
     """Render, compare, fit and judge one candidate pose.
 
     plane: the belt in the base frame; with edge_band_px > 1 it lets compare_depth tell mixed
     pixels at depth steps from see-through, and the pose must rest on it within
-    max_support_gap_mm (support_gap). blocked: see silhouette_agreement.
+    max_support_gap_mm (support_gap), flat on a face within max_rest_tilt_deg (rest_tilt). blocked: see silhouette_agreement.
     rotation_sigma_deg: the fine fit's 1-sigma rotation uncertainty, judged against
     max_rotation_sigma_deg.
     """
@@ -373,6 +377,7 @@ def verify(
         scores["rotation_sigma_deg"] = rotation_sigma_deg
     if plane is not None:
         scores["support_gap_mm"] = support_gap(model, T_base_part, plane)
+        scores["rest_tilt_deg"] = rest_tilt(model, T_base_part, plane)
     if edges is not None:
         scores.update(silhouette_agreement(model, T_base_part, T_base_camera, edges, blocked=blocked, camera=camera,
                                            plane=plane, min_edge_height_mm=min_edge_height_mm,
@@ -380,6 +385,7 @@ def verify(
     verdict = judge(
         scores, model.spec, max_truncation, max_silhouette_error_mm, min_silhouette_coverage, rmse_floor_mm,
         max_support_gap_mm=max_support_gap_mm, max_rotation_sigma_deg=max_rotation_sigma_deg,
+        max_rest_tilt_deg=max_rest_tilt_deg,
     )
     return dataclasses.replace(verdict, rendering=rendering)
 
@@ -395,3 +401,14 @@ def support_gap(model: PartModel, T_base_part: np.ndarray, plane: Plane) -> floa
     2 mm of edge smear came out 4 mm off, 2 mm high) or lies on something else.
     """
     return float(plane.signed_distance(transform_points(T_base_part, model.vertices)).min())
+
+
+def rest_tilt(model: PartModel, T_base_part: np.ndarray, plane: Plane) -> float:
+    """Angle (deg) between the belt and the nearest face the part can lie flat on, at this pose.
+
+    Lowest point on the belt is not enough: a bracket on its side rolled 1.2 deg about its long
+    axis still touches it (support gap -0.4 mm), but lies on no face. On a belt a part lies flat.
+    """
+    down = -(T_base_part[:3, :3].T @ plane.normal)  # the belt's downward normal, part frame
+    cos = float(np.clip(np.max(rest_facet_normals(model) @ down), -1.0, 1.0))
+    return float(np.degrees(np.arccos(cos)))

@@ -184,6 +184,23 @@ def test_a_pose_must_rest_on_the_belt(models):
     assert "model above the belt by 3.0 mm" in lifted.reason
 
 
+def test_a_pose_must_lie_flat_on_a_face(models):
+    from perception.verify import rest_tilt
+
+    sc = demo_scene(BRACKET.name, 7, "structured_light")
+    T = sc.T_base_part
+    model = models[BRACKET.name]
+    assert rest_tilt(model, T, BELT) < 0.01
+    assert rest_tilt(model, _about(T, (0, 0, 1), 30.0), BELT) < 0.01  # turning on the belt keeps it flat
+    assert rest_tilt(model, _about(T, (1, 0, 0), 1.2), BELT) == pytest.approx(1.2, abs=0.01)
+    on_its_side = _about(T, (1, 0, 0), 90.0, (0.0, 25.0, 0.0))
+    assert rest_tilt(model, on_its_side, BELT) < 0.01
+    seg = segment_scene(sc.points_camera, sc.depth, CAMERA, T_BASE_CAMERA, DEMO_PARAMS, BELT).segments[0]
+    rolled = verify(model, _about(T, (1, 0, 0), 1.2), T_BASE_CAMERA, sc.depth, CAMERA, seg.surface, TOL, 0.02,
+                    plane=BELT, max_rest_tilt_deg=DEMO_PARAMS.max_rest_tilt_deg)
+    assert "lies on no face: tilted 1.20 deg > 0.50 deg" in rolled.reason
+
+
 def test_a_pose_the_data_holds_loosely_is_rejected_by_name():
     from perception.types import ModelSpec
     from perception.verify import judge
