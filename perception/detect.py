@@ -160,11 +160,14 @@ def segment_scene(
         pts, pix = pts[dense], pix[dense]
     t = timer.add("noise", t)
 
-    centroids, voxel_of = preprocess.voxel_grid(pts, params.voxel_mm)
+    voxel_mm = _grouping_voxel_mm(params)
+    centroids, voxel_of = preprocess.voxel_grid(pts, voxel_mm)
     t = timer.add("voxel", t)
     keep = preprocess.statistical_inliers(centroids, params.outlier_neighbors, params.outlier_std_ratio)
     t = timer.add("outliers", t)
-    clusters = preprocess.cluster(centroids[keep], params.cluster_distance_mm, params.min_cluster_points, plane)
+    # a surface seen from above covers (voxel)^-2 voxels: the minimum cluster keeps its area
+    min_points = max(int(round(params.min_cluster_points * (params.voxel_mm / voxel_mm) ** 2)), 1)
+    clusters = preprocess.cluster(centroids[keep], params.cluster_distance_mm, min_points, plane)
     t = timer.add("cluster", t)
 
     label = np.full(len(centroids), -1, dtype=np.int64)
@@ -199,6 +202,18 @@ def segment_scene(
     noise = SensorNoise(noise_mm, preprocess.estimate_edge_band_px(seg_images), block)
     timer.add("noise", t)
     return SceneSegmentation(segments, plane, timer.ms, noise)
+
+
+def _grouping_voxel_mm(params: DetectParams) -> float:
+    """Voxel of the outlier filter and the clustering: half the cluster distance.
+
+    Only grouping uses these voxels (the segments' points come from the depth image), and
+    neighbouring voxels half the link distance apart stay linked. Finer costs time for nothing:
+    1 mm voxels instead of 1.5 mm gave the same segments in 50 single and 10 cluttered scenes at
+    15 ms more per frame (structured light), and 35 ms more at 0.5 mm noise, where a surface
+    straddles two voxel layers.
+    """
+    return params.cluster_distance_mm / 2.0
 
 
 def build_segment(

@@ -77,9 +77,9 @@ class PartModel:
 class DetectParams:
     roi_min: tuple[float, float, float]  # crop box in the base frame, mm
     roi_max: tuple[float, float, float]
-    voxel_mm: float = 1.0
+    voxel_mm: float = 1.0  # block size of a segment's points (grouping uses cluster_distance_mm / 2)
     cluster_distance_mm: float = 3.0
-    min_cluster_points: int = 200
+    min_cluster_points: int = 200  # in voxel_mm voxels, i.e. 200 mm^2 of footprint seen
     seed: int = 0
     # tuning; the defaults suit the demo cell. The recipe's acceptance thresholds are in ModelSpec.
     outlier_neighbors: int = 16
