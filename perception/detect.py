@@ -25,7 +25,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError
 
-from perception import coarse, fine, preprocess, verify
+from perception import carve, coarse, fine, preprocess, verify
 from perception.geometry import canonical_pose, invert, transform_points
 from perception.models import near_symmetries
 from perception.types import (
@@ -125,8 +125,13 @@ def segment_scene(
     params: DetectParams,
     expected_plane: Plane | None = None,
     max_extent_mm: float = np.inf,
+    models: Sequence[PartModel] = (),
 ) -> SceneSegmentation:
     """Preprocessing up to clean, image-aware segments.
+
+    A cluster larger than max_extent_mm is split in the image where the belt shows between
+    touching parts, and what is still too large is carved by the models' footprints
+    (perception.carve) when `models` are given.
 
     Order: the belt plane goes before the voxel grid and the outlier filter, because the belt is
     most of the ROI (~90 % of ~440 k returns in the demo cell). Fitting the plane on a seeded
@@ -183,6 +188,8 @@ def segment_scene(
         parts = [pk]
         if _footprint_extent(centroids[keep[c]], plane) > max_extent_mm:
             parts = _split_oversize(pk, cam_depth, camera, T_base_camera, plane, params, max_extent_mm)
+            parts = [q for part in parts for q in _carve_oversize(part, cam_depth, camera, T_base_camera, plane,
+                                                                  models, max_extent_mm)]
         for j, part in enumerate(parts):
             others = np.concatenate([q for i, q in enumerate(parts) if i != j]) if len(parts) > 1 else None
             pieces.append((k, part, others, len(c) if len(parts) == 1 else len(part)))
@@ -259,6 +266,22 @@ def _pixel_points(depth: np.ndarray, camera: Camera, T_base_camera: np.ndarray, 
 
 
 SPLIT_ERODE_PX = (1, 2, 3)  # ever deeper cuts while a piece is still larger than any model
+
+
+def _carve_oversize(pixels, depth, camera, T_base_camera, plane, models, max_extent_mm) -> list[np.ndarray]:
+    """A piece the image split left larger than any model: carve it by the models' footprints."""
+    if not models:
+        return [pixels]
+    z = depth.ravel()[pixels]
+    pixels = pixels[np.isfinite(z)]
+    points = _pixel_points(depth, camera, T_base_camera, pixels)
+    if _footprint_extent(points[:: max(1, len(points) // 3000)], plane) <= max_extent_mm:
+        return [pixels]
+
+    def extent(p):
+        return _footprint_extent(p[:: max(1, len(p) // 3000)], plane)
+
+    return carve.carve(pixels, points, plane, models, extent, max_extent_mm)
 
 
 def _split_oversize(pixels, depth, camera, T_base_camera, plane, params, max_extent_mm) -> list[np.ndarray]:
@@ -776,7 +799,8 @@ def detect(
     """
     t_start = time.perf_counter()
     largest = max((m.diameter for m in models), default=np.inf)
-    seg = segment_scene(points_camera, depth, camera, T_base_camera, params, expected_plane, OVERSIZE_RATIO * largest)
+    seg = segment_scene(points_camera, depth, camera, T_base_camera, params, expected_plane, OVERSIZE_RATIO * largest,
+                        models)
     timings = {k: 0.0 for k in ("crop", "plane", "voxel", "outliers", "cluster", "segment", "noise")}
     timings.update(seg.timings_ms)
     for k in ("features", "coarse", "fine", "verify", "disambiguate", "claim"):

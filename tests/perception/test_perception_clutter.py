@@ -60,6 +60,25 @@ def test_a_tall_part_seen_as_two_clusters_is_found_once(holder):
     assert outcomes.count("success") == len(scene.parts), outcomes
 
 
+def test_blanks_pressed_flush_together_are_carved_apart_by_their_footprints(holder):
+    scene = pb.make_scene(1, "clutter", holder, "structured_light", seed=0)
+    blanks = {t.object_id for t in scene.parts if t.name == "blank_100x100x5"}
+    largest = max(m.diameter for m in holder.models)
+    uncarved = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, None,
+                             OVERSIZE_RATIO * largest).segments
+    assert any(sum(_parts_in(s, scene)[b] > 0.2 * len(s.pixels) for b in blanks) >= 3 for s in uncarved), (
+        "precondition: three blanks in one cluster no gap divides")
+    carved = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, None,
+                           OVERSIZE_RATIO * largest, holder.models).segments
+    for b in blanks:  # each blank is (nearly all of) a segment of its own
+        assert any(_parts_in(s, scene)[b] > 0.95 * len(s.pixels) for s in carved), b
+    result = detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS)
+    dets = [(d.part_name, d.T_base_part) for d in result.detections]
+    per_part = pb.score_scene(scene, dets, holder)["per_part"]
+    assert [o for name, o, *_ in per_part if name == "blank_100x100x5"] == ["success"] * len(blanks), per_part
+    assert "accepted_wrong" not in [o for _, o, *_ in per_part]
+
+
 def test_cluttered_scenes_find_parts_or_reject_them_never_wrong(holder):
     outcomes = []
     for seed in (0, 3, 4):
@@ -67,7 +86,6 @@ def test_cluttered_scenes_find_parts_or_reject_them_never_wrong(holder):
             scene = pb.make_scene(index, "clutter", holder, "structured_light", seed=seed)
             outcomes += _outcomes(scene, holder)
     assert "accepted_wrong" not in outcomes, outcomes
-    # measured 18 of 23; the 5 misses are all in one scene (seed 0, scene 1): three 5 mm blanks
-    # touching without a visible gap form one cluster larger than any part that the depth image
-    # cannot cut, and two brackets beside them are rejected
-    assert outcomes.count("success") >= 0.7 * len(outcomes), outcomes
+    # measured 22 of 23 (18 before the footprint carving: three blanks pressed flush in seed 0,
+    # scene 1 formed one cluster); the miss is a bracket on its side whose outline coverage is 0.76
+    assert outcomes.count("success") >= 0.85 * len(outcomes), outcomes
