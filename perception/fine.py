@@ -30,6 +30,10 @@ FRONT_FACING_COS = 0.2
 CAUCHY_K = 2.5
 ALIGNED_TAN = 0.05  # edges within ~3 deg of the pixel grid get less than full weight
 ALIGNED_FLOOR = 0.05
+# Stop once every component of a step is below this share of the pose's formal 1-sigma: with
+# 0.5 mm noise the robust reweighting keeps moving the pose by ~1e-4 mm and the absolute
+# tolerance ran 14-27 iterations, against 9-13 without noise.
+STOP_SIGMA_RATIO = 0.1
 
 
 @dataclass(frozen=True, eq=False)
@@ -42,6 +46,14 @@ class FineResult:
     contour_inliers: int
     sigma_mm: np.ndarray  # (6,) 1-sigma of (rx, ry, rz [rad], tx, ty, tz [mm]) from the normal matrix
     converged: bool
+
+
+def _formal_sigma(H: np.ndarray) -> np.ndarray:
+    """1-sigma of (rx, ry, rz, tx, ty, tz) from the normal matrix (0 where it is singular)."""
+    try:
+        return np.sqrt(np.clip(np.diag(np.linalg.inv(H)), 0.0, None))
+    except np.linalg.LinAlgError:
+        return np.zeros(6)
 
 
 def silhouette_edges(
@@ -203,9 +215,14 @@ def refine(
                 break
             H = Htot
             # Levenberg damping keeps a nearly unobservable direction from jumping
-            xi = -np.linalg.solve(Htot + 1e-9 * np.trace(Htot) * np.eye(6), gtot)
+            damped = Htot + 1e-9 * np.trace(Htot) * np.eye(6)
+            xi = -np.linalg.solve(damped, gtot)
             T_part_base = se3_exp(xi) @ T_part_base
             if np.linalg.norm(xi[:3]) < tolerance and np.linalg.norm(xi[3:]) < tolerance * 100:
+                converged = True
+                break
+            if np.all(np.abs(xi) < STOP_SIGMA_RATIO * _formal_sigma(damped)):
+                # steps far below what the data can resolve: noise being chased
                 converged = True
                 break
     try:
