@@ -569,7 +569,10 @@ def match_segment(
 
 
 def _rejection(segment: SceneSegment, cands: list[Candidate], ms: dict) -> Rejection:
-    top = max(cands, key=lambda c: c.quality, default=None)
+    # the reason comes from a candidate that failed: a quick pose that verified and then lost it in
+    # the full refinement must not be reported as "ok"
+    failed = [c for c in cands if not c.verdict.accepted] or cands
+    top = max(failed, key=lambda c: c.quality, default=None)
     if "oversize_mm" in ms:
         reason = f"segment larger than any model: {ms['oversize_mm']:.0f} mm footprint"
     else:

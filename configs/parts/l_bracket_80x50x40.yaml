@@ -19,5 +19,6 @@ stamp:
 acceptance:
   min_inlier_ratio: 0.8
   max_free_space_violation: 0.05
+  max_hidden_behind: 0.03  # model surface behind what the camera saw of the part
   max_rmse: 0.5 mm
   min_fitness: 0.5
