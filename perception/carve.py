@@ -15,7 +15,7 @@ verification; carving only decides which pixels are matched together, never a po
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -97,7 +97,7 @@ def carve(
     points_base: np.ndarray,
     plane: Plane,
     models: Sequence[PartModel],
-    extent_mm,
+    extent_mm: Callable[[np.ndarray], float],
     max_extent_mm: float,
 ) -> list[np.ndarray]:
     """Split one cluster's pixels (with their base-frame points) into parts by model footprints.

@@ -269,18 +269,16 @@ SPLIT_ERODE_PX = (1, 2, 3)  # ever deeper cuts while a piece is still larger tha
 
 
 def _carve_oversize(pixels, depth, camera, T_base_camera, plane, models, max_extent_mm) -> list[np.ndarray]:
-    """A piece the image split left larger than any model: carve it by the models' footprints."""
+    """A piece the image split left larger than any model: carve it by the models' footprints
+    (carve.carve returns a piece that is small enough as it is)."""
     if not models:
         return [pixels]
-    z = depth.ravel()[pixels]
-    pixels = pixels[np.isfinite(z)]
+    pixels = pixels[np.isfinite(depth.ravel()[pixels])]  # aligned with the points below
+
+    def extent(points):
+        return _footprint_extent(points[:: max(1, len(points) // 3000)], plane)
+
     points = _pixel_points(depth, camera, T_base_camera, pixels)
-    if _footprint_extent(points[:: max(1, len(points) // 3000)], plane) <= max_extent_mm:
-        return [pixels]
-
-    def extent(p):
-        return _footprint_extent(p[:: max(1, len(p) // 3000)], plane)
-
     return carve.carve(pixels, points, plane, models, extent, max_extent_mm)
 
 
@@ -351,6 +349,8 @@ NOISE_RMSE_SIGMAS = 3.2  # segment rmse allowed up to 3.2 sigma of a surface poi
 NOISY_EDGE_ERROR_SIGMAS = 0.47  # silhouette error limit 0.7 mm at 1.5 mm noise
 NOISY_COVERAGE_GATE_SIGMAS = 1.33  # an outline sample is covered by an edge within 2 mm
 NOISY_MIN_COVERAGE = 0.6
+SUPPORT_GAP_SIGMAS = 1.0  # the support gap allowed grows to 1 sigma of the depth noise
+REST_TILT_DEG_PER_MM = 0.3  # tilt allowed per mm of depth noise on top of the param
 
 
 def _outline_limits(params: DetectParams, noise: SensorNoise) -> tuple[float, float, float]:
@@ -368,7 +368,8 @@ def _verify(model, fit, T_base_camera, depth, camera, segment, params, plane=Non
     """Verify a refined pose (fit: a fine.FineResult, or a bare 4x4 pose, as for a known truth)."""
     noise = noise or SensorNoise()
     max_edge_error, min_coverage, coverage_gate = _outline_limits(params, noise)
-    T = fit if isinstance(fit, np.ndarray) else fit.T_base_part
+    refinement = None if isinstance(fit, np.ndarray) else fit
+    T = fit if refinement is None else refinement.T_base_part
     return verify.verify(
         model,
         T,
@@ -388,7 +389,7 @@ def _verify(model, fit, T_base_camera, depth, camera, segment, params, plane=Non
         min_edge_height_mm=EDGE_HEIGHT_STEPS * params.plane_distance_mm,
         coverage_gate_mm=coverage_gate,
         max_support_gap_mm=max(params.max_support_gap_mm, SUPPORT_GAP_SIGMAS * noise.depth_mm),
-        rotation_sigma_deg=None if isinstance(fit, np.ndarray) else float(np.degrees(np.max(fit.sigma_mm[:3]))),
+        rotation_sigma_deg=None if refinement is None else float(np.degrees(np.max(refinement.sigma_mm[:3]))),
         max_rotation_sigma_deg=params.max_rotation_sigma_deg,
         max_rest_tilt_deg=params.max_rest_tilt_deg + REST_TILT_DEG_PER_MM * noise.depth_mm,
     )
@@ -408,8 +409,6 @@ def _surroundings(
     return (slice(v0, v1), slice(u0, u1)), mask, ndimage.binary_dilation(mask, iterations=reach_px)
 
 
-SUPPORT_GAP_SIGMAS = 1.0
-REST_TILT_DEG_PER_MM = 0.3  # tilt allowed per mm of depth noise on top of the param
 AMBIGUITY_MARGIN = 0.01  # quality a pose must beat its near-symmetric twin by to be told from it
 
 
@@ -608,7 +607,6 @@ def _detection(segment: SceneSegment, best: Candidate, ms: dict, T_camera_base: 
 CLAIMED_SHARE = 0.6  # a segment mostly inside an accepted part's silhouette is a fragment of it
 CLAIM_MARGIN_PX = 2  # an accepted part claims its silhouette grown by the edge band and this
 MAX_DERIVED_PIECES = 24  # per frame: pieces cut, left over or joined, beyond the clusters
-CUT_ERODE_PX = (1, 2, 3)
 JOIN_REACH_PX = 24  # a rejected segment tries joining fragments this close in the image
 JOIN_TRIES = 2  # ... the smallest ones first, at most this many
 JOIN_MIN_FITNESS = 0.95  # share of a joined segment the accepted part must explain
@@ -645,13 +643,13 @@ def _unclaimed_pieces(pixels: np.ndarray, claimed: np.ndarray, min_pixels: int) 
 
 
 def _cut_pieces(pixels: np.ndarray, shape: tuple[int, int], min_pixels: int, depth_from: int) -> tuple[list[np.ndarray], int]:
-    """Touching parts in one segment: the first erosion depth (from CUT_ERODE_PX[depth_from] on)
+    """Touching parts in one segment: the first erosion depth (from SPLIT_ERODE_PX[depth_from] on)
     that cuts it into several pieces, and the index of the next depth to try on those pieces."""
-    for k in range(depth_from, len(CUT_ERODE_PX)):
-        pieces = preprocess.split_touching(pixels, shape, CUT_ERODE_PX[k], min_pixels)
+    for k in range(depth_from, len(SPLIT_ERODE_PX)):
+        pieces = preprocess.split_touching(pixels, shape, SPLIT_ERODE_PX[k], min_pixels)
         if len(pieces) > 1:
             return pieces, k + 1
-    return [], len(CUT_ERODE_PX)
+    return [], len(SPLIT_ERODE_PX)
 
 
 def _labels_near(pixels: np.ndarray, labels: np.ndarray, reach_px: int) -> set[int]:
@@ -663,7 +661,7 @@ def _labels_near(pixels: np.ndarray, labels: np.ndarray, reach_px: int) -> set[i
 @dataclass
 class _Work:
     segment: SceneSegment
-    cut_depth: int = 0  # next CUT_ERODE_PX index to try when it is rejected
+    cut_depth: int = 0  # next SPLIT_ERODE_PX index to try when it is rejected
 
 
 class _FrameMatcher:

@@ -49,11 +49,11 @@ class FineResult:
 
 
 def _formal_sigma(H: np.ndarray) -> np.ndarray:
-    """1-sigma of (rx, ry, rz, tx, ty, tz) from the normal matrix (0 where it is singular)."""
+    """1-sigma of (rx, ry, rz [rad], tx, ty, tz [mm]) from the normal matrix (inf if singular)."""
     try:
         return np.sqrt(np.clip(np.diag(np.linalg.inv(H)), 0.0, None))
     except np.linalg.LinAlgError:
-        return np.zeros(6)
+        return np.full(6, np.inf)
 
 
 def silhouette_edges(
@@ -225,11 +225,7 @@ def refine(
                 # steps far below what the data can resolve: noise being chased
                 converged = True
                 break
-    try:
-        cov = np.linalg.inv(H)
-        sigma6 = np.sqrt(np.clip(np.diag(cov), 0, None))
-    except np.linalg.LinAlgError:
-        sigma6 = np.full(6, np.inf)
+    sigma6 = _formal_sigma(H)
     return FineResult(
         T_base_part=invert(T_part_base),
         iterations=it_total,

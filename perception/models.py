@@ -66,13 +66,15 @@ def mesh_scene(model: PartModel) -> o3d.t.geometry.RaycastingScene:
 
 
 def rest_facet_normals(model: PartModel) -> np.ndarray:
-    """Outward unit normals (part frame) of the convex hull's facets: the faces it can lie on."""
+    """Outward unit normals (part frame) of the convex hull's faces: what the part can lie on.
+
+    Every hull triangle, not trimesh's facets: those are only the faces of two or more coplanar
+    triangles, and a single-triangle face is as good to lie on.
+    """
     normals = model.runtime.get("rest_facets")
     if normals is None:
         hull = trimesh.Trimesh(np.asarray(model.vertices), np.asarray(model.triangles), process=False).convex_hull
-        normals = np.asarray(hull.facets_normal, dtype=np.float64).reshape(-1, 3)
-        if len(normals) == 0:  # a hull without coplanar pairs: every triangle is a facet
-            normals = np.asarray(hull.face_normals, dtype=np.float64)
+        normals = np.asarray(hull.face_normals, dtype=np.float64)
         model.runtime["rest_facets"] = normals
     return normals
 
