@@ -271,6 +271,9 @@ class Perception(Model):
     voxel: PositiveLength = 1.0
     cluster_distance: PositiveLength = 3.0
     min_cluster_points: int = Field(200, ge=10)
+    # a part lies on the belt: the fit holds its resting face on the fitted belt plane within this
+    # 1-sigma (0 turns it off; raise it for a worn or wavy belt)
+    rest_prior_sigma: Annotated[Length, Field(ge=0)] = 0.02
     seed: int = 0
     cache_dir: str = ".cache/cellctl/models"
 
@@ -315,6 +318,7 @@ class Acceptance(Model):
     min_inlier_ratio: Ratio = 0.8  # visible model surface explained by the scan
     max_free_space_violation: Ratio = 0.05  # model surface where the camera saw through
     max_hidden_behind: Ratio = 0.03  # model surface behind the part's own observed surface
+    min_normal_agreement: Ratio = 0.9  # seen surface whose normal agrees with the model's
     max_rmse: PositiveLength = 0.5
     min_fitness: Ratio = 0.5
 

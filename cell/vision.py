@@ -36,6 +36,7 @@ def model_spec(recipe: Recipe) -> ModelSpec:
         min_inlier_ratio=recipe.acceptance.min_inlier_ratio,
         max_free_space_violation=recipe.acceptance.max_free_space_violation,
         max_hidden_behind=recipe.acceptance.max_hidden_behind,
+        min_normal_agreement=recipe.acceptance.min_normal_agreement,
         max_rmse_mm=recipe.acceptance.max_rmse,
         min_fitness=recipe.acceptance.min_fitness,
     )
@@ -64,6 +65,7 @@ class Vision:
         self.params = DetectParams(
             roi_min=p.roi_min, roi_max=p.roi_max, voxel_mm=p.voxel,
             cluster_distance_mm=p.cluster_distance, min_cluster_points=p.min_cluster_points, seed=p.seed,
+            rest_prior_sigma_mm=p.rest_prior_sigma,
         )
         self.station = np.asarray(config.frames.scan_station, dtype=float)
 

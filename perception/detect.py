@@ -351,6 +351,10 @@ NOISY_COVERAGE_GATE_SIGMAS = 1.33  # an outline sample is covered by an edge wit
 NOISY_MIN_COVERAGE = 0.6
 SUPPORT_GAP_SIGMAS = 1.0  # the support gap allowed grows to 1 sigma of the depth noise
 REST_TILT_DEG_PER_MM = 0.3  # tilt allowed per mm of depth noise on top of the param
+# A normal from the depth scatters by ~8 deg per mm of noise (median; measured 0.4 deg at 0.05 mm,
+# 4-5 deg at 0.5 mm, 11-13 deg at 1.5 mm): a pixel agrees within 20 deg per mm, at least 5 deg
+NORMAL_DEG_PER_MM = 20.0
+MIN_NORMAL_LIMIT_DEG = 5.0
 
 
 def _outline_limits(params: DetectParams, noise: SensorNoise) -> tuple[float, float, float]:
@@ -362,6 +366,11 @@ def _outline_limits(params: DetectParams, noise: SensorNoise) -> tuple[float, fl
         min(params.min_silhouette_coverage, NOISY_MIN_COVERAGE),
         max(1.0, NOISY_COVERAGE_GATE_SIGMAS * noise.depth_mm),
     )
+
+
+def _rest(params: DetectParams, plane: Plane | None) -> dict:
+    """The fine fit's rest prior: the part lies on the belt (fine._rest_prior)."""
+    return {"belt": plane, "rest_sigma_mm": params.rest_prior_sigma_mm}
 
 
 def _verify(model, fit, T_base_camera, depth, camera, segment, params, plane=None, noise=None, blocked=None):
@@ -392,6 +401,7 @@ def _verify(model, fit, T_base_camera, depth, camera, segment, params, plane=Non
         rotation_sigma_deg=None if refinement is None else float(np.degrees(np.max(refinement.sigma_mm[:3]))),
         max_rotation_sigma_deg=params.max_rotation_sigma_deg,
         max_rest_tilt_deg=params.max_rest_tilt_deg + REST_TILT_DEG_PER_MM * noise.depth_mm,
+        normal_limit_deg=max(MIN_NORMAL_LIMIT_DEG, NORMAL_DEG_PER_MM * noise.depth_mm),
     )
 
 
@@ -422,7 +432,8 @@ def _disambiguate(best, segment, depth, camera, T_base_camera, params, plane, no
     """
     twins = []
     for S in near_symmetries(best.model):
-        r = fine.refine(segment.surface, segment.edges, best.model, best.T_base_part @ S, T_base_camera, FINE_GATES, 10)
+        r = fine.refine(segment.surface, segment.edges, best.model, best.T_base_part @ S, T_base_camera, FINE_GATES, 10,
+                        **_rest(params, plane))
         if coarse.same_pose(r.T_base_part, best.T_base_part, best.model.symmetry_group, SAME_POSE_MM, SAME_POSE_DEG):
             continue  # the refinement went back: the data decide
         v = _verify(best.model, r, T_base_camera, depth, camera, segment, params, plane, noise, blocked)
@@ -497,7 +508,7 @@ def match_segment(
     def refined(model: PartModel, T: np.ndarray, gates: tuple[float, ...], source: str) -> Candidate:
         """The pose refined through `gates` (10 iterations each) and verified."""
         nonlocal t
-        r = fine.refine(segment.surface, segment.edges, model, T, T_base_camera, gates, 10)
+        r = fine.refine(segment.surface, segment.edges, model, T, T_base_camera, gates, 10, **_rest(params, plane))
         t = timer.add("fine", t)
         verdict = _verify(model, r, T_base_camera, depth, camera, segment, params, plane, noise, blocked)
         t = timer.add("verify", t)
@@ -522,7 +533,8 @@ def match_segment(
         nonlocal t
         done: list[np.ndarray] = []
         for h in hyps:
-            r = fine.refine(segment.surface, segment.edges, model, h.T_base_part, T_base_camera, gates, 8)
+            r = fine.refine(segment.surface, segment.edges, model, h.T_base_part, T_base_camera, gates, 8,
+                            **_rest(params, plane))
             t = timer.add("fine", t)
             if any(coarse.same_pose(r.T_base_part, d, model.symmetry_group, SAME_POSE_MM, SAME_POSE_DEG) for d in done):
                 continue

@@ -21,8 +21,8 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from perception.geometry import invert, se3_exp, transform_points
-from perception.models import mesh_scene
-from perception.types import EdgeObservations, PartModel
+from perception.models import mesh_scene, rest_contacts, rest_facet_normals
+from perception.types import EdgeObservations, PartModel, Plane
 
 # A silhouette edge: one adjacent face looks towards the camera, the other is turned away or so
 # grazing (beyond ~78 deg) that sensors return nothing from it.
@@ -138,6 +138,26 @@ def _accumulate(q: np.ndarray, n: np.ndarray, r: np.ndarray, w: np.ndarray) -> t
     return Jw.T @ J, Jw.T @ r
 
 
+def _rest_prior(model: PartModel, belt: Plane, T_base_part: np.ndarray, sigma_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Normal equations of "the rest facet lies on the belt": for each contact point v of the facet
+    whose normal is nearest the belt's downward normal, its height above the belt is a residual.
+
+    What a conveyor gives for free: a part on a belt lies on one of its faces. From above, the
+    data of a part on its side (thin walls, mixed pixels) hold its roll and height weakly; the
+    fit then tilts it by ~1 deg next to a neighbour. The contact points as a whole carry one
+    sigma of height (their weights share 1/sigma^2), and the facet's extent sets the tilt it holds.
+    In the fit's parametrisation the scene (and the belt with it) moves: q' = q + w x q + t.
+    """
+    R_pb = T_base_part[:3, :3].T
+    n_part = R_pb @ belt.normal  # belt normal in the part frame (up, towards the camera)
+    d_part = float(belt.normal @ T_base_part[:3, 3] + belt.d)
+    facet = int(np.argmax(rest_facet_normals(model) @ -n_part))
+    v = rest_contacts(model, facet)
+    r = v @ n_part + d_part  # height of each contact point above the belt
+    w = np.full(len(v), 1.0 / (sigma_mm**2 * len(v)))
+    return _accumulate(v, np.broadcast_to(-n_part, v.shape), r, w)
+
+
 COARSE_GATE_STRIDE = 3
 COARSE_GATE_MIN_POINTS = 1500  # below this every point is used at every gate
 
@@ -153,8 +173,15 @@ def refine(
     surface_floor_mm: float = 0.005,
     contour_floor_mm: float = 0.05,
     tolerance: float = 2e-6,
+    belt: Plane | None = None,
+    rest_sigma_mm: float = 0.0,
 ) -> FineResult:
-    """Robust Gauss-Newton from T_base_part through a schedule of correspondence gates."""
+    """Robust Gauss-Newton from T_base_part through a schedule of correspondence gates.
+
+    belt (base frame) and rest_sigma_mm > 0: the part lies on the belt, so the contact points of
+    the rest facet nearest to the belt's orientation are held on it, each with 1-sigma
+    rest_sigma_mm (see _rest_prior).
+    """
     scene = mesh_scene(model)
     T_part_base = invert(T_base_part)
     p_src = np.ascontiguousarray(surface_points_base, dtype=np.float64)
@@ -211,6 +238,10 @@ def refine(
                         Htot += Hc
                         gtot += gc
                         c_rmse = float(np.sqrt(np.mean(rc**2)))
+            if belt is not None and rest_sigma_mm > 0.0 and np.any(Htot):
+                Hr, gr = _rest_prior(model, belt, invert(T_part_base), rest_sigma_mm)
+                Htot += Hr
+                gtot += gr
             if not np.any(Htot):
                 break
             H = Htot

@@ -71,12 +71,29 @@ def rest_facet_normals(model: PartModel) -> np.ndarray:
     Every hull triangle, not trimesh's facets: those are only the faces of two or more coplanar
     triangles, and a single-triangle face is as good to lie on.
     """
-    normals = model.runtime.get("rest_facets")
-    if normals is None:
+    return _rest_facets(model)[0]
+
+
+def rest_contacts(model: PartModel, facet: int) -> np.ndarray:
+    """(K, 3) hull vertices (part frame) in the plane of one rest facet: where it touches the belt."""
+    _, vertices, touches = _rest_facets(model)
+    return vertices[touches[:, facet]]
+
+
+CONTACT_MM = 0.01  # a hull vertex this close to a facet's plane lies in it
+
+
+def _rest_facets(model: PartModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    cached = model.runtime.get("rest_facets")
+    if cached is None:
         hull = trimesh.Trimesh(np.asarray(model.vertices), np.asarray(model.triangles), process=False).convex_hull
         normals = np.asarray(hull.face_normals, dtype=np.float64)
-        model.runtime["rest_facets"] = normals
-    return normals
+        vertices = np.asarray(hull.vertices, dtype=np.float64)
+        support = vertices @ normals.T  # (V, F): how far out along each facet normal
+        touches = support >= support.max(axis=0, keepdims=True) - CONTACT_MM
+        cached = (normals, vertices, touches)
+        model.runtime["rest_facets"] = cached
+    return cached
 
 
 def _spec_key(spec: ModelSpec, mesh_bytes: bytes) -> str:

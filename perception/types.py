@@ -39,6 +39,7 @@ class ModelSpec:
     min_inlier_ratio: float = 0.8
     max_free_space_violation: float = 0.05
     max_hidden_behind: float = 0.03
+    min_normal_agreement: float = 0.9
     max_rmse_mm: float = 0.5
     min_fitness: float = 0.5
 
@@ -109,6 +110,8 @@ class DetectParams:
     max_rotation_sigma_deg: float = 0.15
     # and lies flat on one of its faces: tilt from the nearest (plus 0.3 deg per mm of noise)
     max_rest_tilt_deg: float = 0.5
+    # the fine fit holds the rest facet's contact points on the belt with this 1-sigma (0: off)
+    rest_prior_sigma_mm: float = 0.02
 
 
 @dataclass(frozen=True, eq=False)

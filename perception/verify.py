@@ -35,6 +35,13 @@ from perception.models import mesh_scene, rest_facet_normals
 from perception.types import Camera, EdgeObservations, ModelSpec, PartModel, Plane
 
 MIN_VISIBLE_PIXELS = 100
+# Surface normals are compared from the depth itself: a 5x5 box mean, then depth slopes over +-2
+# pixels. The same operator runs on the observed and on the rendered depth, so what it does to a
+# crease or a chamfer it does to both, and only a real difference of orientation remains.
+NORMAL_BOX_PX = 5
+NORMAL_STEP_PX = 2
+NORMAL_SAMPLE_PX = 2  # compared on every second pixel of every second row
+MIN_NORMAL_PIXELS = 30  # fewer compared normals (a flange seen end-on) say too little to judge by
 GRAZING_COS = 0.2  # rendered pixels steeper than ~78 deg: a sensor returns little from them
 CLEAR_VIEW_COS = 0.5  # faces within 60 deg of the viewing ray return reliably
 
@@ -97,6 +104,7 @@ def compare_depth(
     edge_band_px: int = 1,
     plane_camera: Plane | None = None,
     blocked: np.ndarray | None = None,
+    normal_limit_deg: float = 10.0,
 ) -> dict[str, float]:
     """Per-pixel agreement of a rendering with the observed depth image (NaN = no return).
 
@@ -110,6 +118,10 @@ def compare_depth(
     Without the plane the band is not widened.
     blocked: (H, W) bool, the pixels of other segments; an occluded pixel elsewhere counts as the
     part's own surface in front of the model (hidden_behind_ratio).
+    normal_agreement: share of the depth inliers away from rendered steps whose surface normal,
+    from the observed depth, is within normal_limit_deg of the rendered one (normal_pixels of them;
+    normal_error_deg their median angle). It sees what depth within tolerance does not: a face
+    turned while its points stay close.
     """
     R = rendering.depth
     h, w = R.shape
@@ -159,6 +171,9 @@ def compare_depth(
         step |= ring | (band & above_belt)
     core = hit & inside & ~step & (rendering.cos_incidence > GRAZING_COS)
     seen = core & np.isfinite(observed)
+    # normals only from depth inliers: one speckle return in a box tilts its mean by tens of degrees,
+    # and where the depth disagrees the inlier ratio already judges the pose
+    agreeing = np.where(np.abs(observed - R) <= tolerance_mm, observed, np.nan)
     n_seen = int(seen.sum())
     diff = (observed - R)[seen]
     inl = np.abs(diff) <= tolerance_mm
@@ -174,7 +189,86 @@ def compare_depth(
         "depth_rmse_mm": float(np.sqrt(np.mean(diff[inl] ** 2))) if inl.any() else float("inf"),
         "truncation": float(truncation),
     }
+    # the operator's support (4 px) must not reach a rendered depth step: across one the box mixes
+    # two surfaces, and the observed side of it also the sensor's mixed pixels
+    reach = NORMAL_BOX_PX // 2 + NORMAL_STEP_PX
+    clear = ~ndimage.binary_dilation(step, np.ones((3, 3), dtype=bool), iterations=reach)
+    sampled = np.zeros_like(clear)
+    sampled[::NORMAL_SAMPLE_PX, ::NORMAL_SAMPLE_PX] = True  # neighbours share most of their support
+    angles = normal_differences(
+        agreeing, np.where(hit, R, np.nan), seen & clear & sampled, rendering.u0, rendering.v0, camera
+    )
+    angles = angles[np.isfinite(angles)]
+    scores["normal_pixels"] = float(angles.size)
+    scores["normal_error_deg"] = float(np.median(angles)) if angles.size else float("inf")
+    scores["normal_agreement"] = float((angles <= normal_limit_deg).mean()) if angles.size else 0.0
     return scores
+
+
+def _box_means(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean depth of the NORMAL_BOX_PX box around every pixel of the window, and whether all of the
+    box is valid (both 0 / False where the box leaves the window)."""
+    h, w = depth.shape
+    k, r = NORMAL_BOX_PX, NORMAL_BOX_PX // 2
+    mean = np.zeros((h, w))
+    full = np.zeros((h, w), dtype=bool)
+    if h < k or w < k:
+        return mean, full
+    valid = np.isfinite(depth)
+    sums = np.zeros((h + 1, w + 1))
+    counts = np.zeros((h + 1, w + 1))
+    sums[1:, 1:] = np.where(valid, depth, 0.0).cumsum(0).cumsum(1)
+    counts[1:, 1:] = valid.cumsum(0).cumsum(1)
+    inner = (slice(r, h - r), slice(r, w - r))
+    mean[inner] = (sums[k:, k:] - sums[:-k, k:] - sums[k:, :-k] + sums[:-k, :-k]) / k**2
+    full[inner] = (counts[k:, k:] - counts[:-k, k:] - counts[k:, :-k] + counts[:-k, :-k]) > k**2 - 0.5
+    return mean, full
+
+
+def depth_normals(depth: np.ndarray, mask: np.ndarray, u0: int, v0: int, camera: Camera) -> np.ndarray:
+    """(N, 3) unit surface normals (camera frame, towards the camera) at the pixels of `mask` in a
+    depth window whose pixel (0, 0) is image pixel (u0, v0); NaN where the operator's support is not
+    all surface.
+
+    Slopes of the box-averaged depth over +-NORMAL_STEP_PX: the box cuts the sensor noise by its
+    width and the step lengthens the baseline, so 0.5 mm of noise gives ~4 deg per pixel at
+    0.55 mm pixels instead of ~40.
+    """
+    h, w = depth.shape
+    s = NORMAL_STEP_PX
+    mean, full = _box_means(depth)
+    zu = np.zeros((h, w))
+    zv = np.zeros((h, w))
+    zu[:, s:-s] = (mean[:, 2 * s :] - mean[:, : -2 * s]) / (2 * s)  # depth change per pixel along u
+    zv[s:-s] = (mean[2 * s :] - mean[: -2 * s]) / (2 * s)
+    ok = np.zeros((h, w), dtype=bool)
+    ok[s:-s, s:-s] = (
+        full[s:-s, s:-s] & full[s:-s, 2 * s :] & full[s:-s, : -2 * s] & full[2 * s :, s:-s] & full[: -2 * s, s:-s]
+    )
+    v, u = np.nonzero(mask)
+    z, gu, gv = mean[v, u], zu[v, u], zv[v, u]
+    xr = (u + u0 - camera.cx) / camera.fx
+    yr = (v + v0 - camera.cy) / camera.fy
+    # P = z (xr, yr, 1): dP/du = gu (xr, yr, 1) + z (1/fx, 0, 0), dP/dv = gv (xr, yr, 1) + z (0, 1/fy, 0);
+    # their cross product, written out
+    a = z / camera.fx
+    b = z / camera.fy
+    n = np.stack([-gu * b, -gv * a, gu * xr * b + gv * yr * a + a * b], axis=-1)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    n = -n  # towards the camera: negative z
+    n[~ok[v, u]] = np.nan
+    return n
+
+
+def normal_differences(
+    observed: np.ndarray, rendered: np.ndarray, mask: np.ndarray, u0: int, v0: int, camera: Camera
+) -> np.ndarray:
+    """Angle (deg) between observed and rendered surface normals at the window pixels in `mask`,
+    NaN where either is not computable (the operator's support crosses a missing return)."""
+    a = depth_normals(observed, mask, u0, v0, camera)
+    b = depth_normals(rendered, mask, u0, v0, camera)
+    cos = np.clip(np.einsum("ij,ij->i", a, b), -1.0, 1.0)
+    return np.degrees(np.arccos(cos))
 
 
 def segment_fit(
@@ -254,14 +348,20 @@ BLOCKED_PROBE_PX = (2.0, 4.0)  # where beyond the outline a touching neighbour w
 
 
 def _borders_blocked(e, m, plus, T_base_part, T_base_camera, blocked, camera) -> np.ndarray:
-    """Silhouette samples (part frame) whose outside, a few pixels out, is a blocked pixel."""
+    """Silhouette samples (part frame) with a blocked pixel a few pixels out, or a few pixels in.
+
+    Out: a touching neighbour hides the edge. In: the part's own surface there went to another
+    segment (a bracket's flange top, merged with a distractor it touches at the same height), so
+    this segment cannot end there; the depth comparison still judges those pixels, which it sees
+    whatever segment they are in.
+    """
     T_camera_part = invert(T_base_camera) @ T_base_part
     out_dir = np.where(plus[:, None], m, -m)
     ec = transform_points(T_camera_part, e)
     px_mm = np.maximum(ec[:, 2], 1.0) / camera.fx  # one pixel at the sample's depth
     h, w = blocked.shape
     hit = np.zeros(len(e), dtype=bool)
-    for k in BLOCKED_PROBE_PX:
+    for k in (*BLOCKED_PROBE_PX, *(-k for k in BLOCKED_PROBE_PX)):
         q = transform_points(T_camera_part, e + out_dir * (k * px_mm)[:, None])
         uv = np.rint(project(q, camera)).astype(np.int64)
         ok = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h) & (q[:, 2] > 0)
@@ -312,6 +412,8 @@ def judge(
         failures.append(
             f"model behind the observed surface {scores['hidden_behind_ratio']:.3f} > {spec.max_hidden_behind:.3f}"
         )
+    if scores.get("normal_pixels", 0.0) >= MIN_NORMAL_PIXELS and scores["normal_agreement"] < spec.min_normal_agreement:
+        failures.append(f"normal agreement {scores['normal_agreement']:.2f} < {spec.min_normal_agreement:.2f}")
     if scores["rmse_mm"] > max_rmse:
         failures.append(f"rmse {scores['rmse_mm']:.3f} mm > {max_rmse:.3f} mm")
     if scores["fitness"] < spec.min_fitness:
@@ -356,6 +458,7 @@ def verify(
     rotation_sigma_deg: float | None = None,
     max_rotation_sigma_deg: float = np.inf,
     max_rest_tilt_deg: float = np.inf,
+    normal_limit_deg: float = 10.0,
 ) -> Verdict:
     """Render, compare, fit and judge one candidate pose.
 
@@ -363,7 +466,7 @@ def verify(
     pixels at depth steps from see-through, and the pose must rest on it within
     max_support_gap_mm (support_gap), flat on a face within max_rest_tilt_deg (rest_tilt). blocked: see silhouette_agreement.
     rotation_sigma_deg: the fine fit's 1-sigma rotation uncertainty, judged against
-    max_rotation_sigma_deg.
+    max_rotation_sigma_deg. normal_limit_deg: see compare_depth.
     """
     T_camera_part = invert(T_base_camera) @ T_base_part
     plane_camera = None
@@ -371,7 +474,7 @@ def verify(
         n_cam = T_base_camera[:3, :3].T @ plane.normal
         plane_camera = Plane(n_cam, plane.d + float(plane.normal @ T_base_camera[:3, 3]))
     rendering = render_model(model, T_camera_part, camera)
-    scores = compare_depth(rendering, depth, camera, tolerance_mm, edge_band_px, plane_camera, blocked)
+    scores = compare_depth(rendering, depth, camera, tolerance_mm, edge_band_px, plane_camera, blocked, normal_limit_deg)
     scores.update(segment_fit(model, T_base_part, segment_points_base, tolerance_mm))
     if rotation_sigma_deg is not None:
         scores["rotation_sigma_deg"] = rotation_sigma_deg

@@ -24,5 +24,6 @@ acceptance:
   min_inlier_ratio: 0.8
   max_free_space_violation: 0.05
   max_hidden_behind: 0.03  # model surface behind what the camera saw of the part
+  min_normal_agreement: 0.9  # seen surface whose normal agrees with the model's
   max_rmse: 0.5 mm
   min_fitness: 0.5

@@ -89,3 +89,21 @@ def test_cluttered_scenes_find_parts_or_reject_them_never_wrong(holder):
     # measured 22 of 23 (18 before the footprint carving: three blanks pressed flush in seed 0,
     # scene 1 formed one cluster); the miss is a bracket on its side whose outline coverage is 0.76
     assert outcomes.count("success") >= 0.85 * len(outcomes), outcomes
+
+
+def test_a_flange_top_merged_with_a_distractor_does_not_hide_the_bracket(holder):
+    """The flange top of a bracket standing on its base comes apart from the base (the wall between
+    hides the belt) and merges with a distractor it touches at the same height. The base's pose
+    predicts an outline there that its own segment cannot show: that outline is not asked for,
+    and the flange top's depth is still checked."""
+    scene = pb.make_scene(3, "clutter", holder, "stereo", seed=0)
+    distractors = {int(i) for i in scene.object_ids.ravel() if i >= 1000}
+    brackets = {t.object_id for t in scene.parts if t.name == "l_bracket_80x50x40"}
+    ids = scene.object_ids.ravel()
+    shared = [s for s in _segments(scene, holder)
+              if any((ids[s.pixels] == b).sum() > 500 for b in brackets)
+              and any((ids[s.pixels] == d).sum() > 500 for d in distractors)]
+    assert shared, "precondition: a bracket's flange top and a distractor share one segment"
+    outcomes = _outcomes(scene, holder)
+    assert "accepted_wrong" not in outcomes, outcomes
+    assert outcomes.count("success") == len(scene.parts), outcomes

@@ -230,3 +230,49 @@ def test_own_surface_in_front_of_the_model_counts_as_hidden_behind_and_a_neighbo
     assert scores["occluded_ratio"] == pytest.approx(0.5)
     assert scores["hidden_behind_ratio"] == pytest.approx(0.25)
     assert compare_depth(rendering, observed, camera, 1.5)["hidden_behind_ratio"] == pytest.approx(0.5)
+
+
+def _plane_depth(camera, normal_deg: float, size: int) -> np.ndarray:
+    """Depth image of a plane through (0, 0, 100) mm turned by normal_deg about the camera's y axis."""
+    vv, uu = np.mgrid[0:size, 0:size].astype(np.float64)
+    xr, yr = (uu - camera.cx) / camera.fx, (vv - camera.cy) / camera.fy
+    n = np.array([np.sin(np.radians(normal_deg)), 0.0, -np.cos(np.radians(normal_deg))])
+    # n . (z (xr, yr, 1) - (0, 0, 100)) = 0
+    return (n[2] * 100.0) / (n[0] * xr + n[1] * yr + n[2])
+
+
+@pytest.mark.parametrize("tilt", [0.0, 20.0, 45.0])
+def test_normals_from_depth_are_the_plane_normal(tilt):
+    from perception.types import Camera
+    from perception.verify import depth_normals
+
+    camera = Camera(40, 40, 100.0, 100.0, 20.0, 20.0)
+    depth = _plane_depth(camera, tilt, 40)
+    mask = np.zeros((40, 40), dtype=bool)
+    mask[10:30, 10:30] = True
+    n = depth_normals(depth, mask, 0, 0, camera)
+    expected = np.array([np.sin(np.radians(tilt)), 0.0, -np.cos(np.radians(tilt))])
+    assert np.all(np.isfinite(n))
+    # (depth along a plane is not linear in the pixels: the box mean bends it by ~0.03 deg at 45 deg)
+    assert np.degrees(np.arccos(np.clip(n @ expected, -1, 1))).max() < 0.05
+    depth[20, 20] = np.nan  # a missing return: no normal where the operator would use it
+    assert np.isnan(depth_normals(depth, mask, 0, 0, camera)[:, 0]).sum() > 0
+
+
+def test_a_face_turned_within_the_depth_tolerance_fails_the_normal_check():
+    """6 deg over +-15 mm moves the surface by at most 1.6 mm: depth calls nearly all of it an
+    inlier; the normals do not."""
+    from perception.types import Camera, ModelSpec
+    from perception.verify import Rendering, compare_depth, judge
+
+    camera = Camera(30, 30, 100.0, 100.0, 15.0, 15.0)
+    rendering = Rendering(0, 0, _plane_depth(camera, 0.0, 30), np.ones((30, 30)))
+    same = compare_depth(rendering, _plane_depth(camera, 0.0, 30), camera, 1.5, normal_limit_deg=5.0)
+    turned = compare_depth(rendering, _plane_depth(camera, 6.0, 30), camera, 1.5, normal_limit_deg=5.0)
+    assert same["normal_agreement"] == 1.0 and same["normal_pixels"] >= 30
+    assert turned["inlier_ratio"] > 0.9
+    assert turned["normal_agreement"] == 0.0
+    assert turned["normal_error_deg"] == pytest.approx(6.0, abs=0.05)
+    scores = {**turned, "rmse_mm": 0.1, "fitness": 1.0, "visible_pixels": 500.0}
+    verdict = judge(scores, ModelSpec(name="p", mesh_path=BRACKET.mesh_path), 0.02)
+    assert "normal agreement 0.00 < 0.90" in verdict.reason
