@@ -44,6 +44,7 @@ perception:
   voxel: 1 mm
   cluster_distance: 3 mm
   min_cluster_points: 200
+  rest_prior_sigma: 0.02 mm  # the fit holds a part's resting face on the belt this tightly (0: off)
   seed: 0
 
 records:

@@ -826,3 +826,30 @@ def detect(
     detections.sort(key=lambda d: -(d.scores["inlier_ratio"] * d.scores["fitness"] * (1 - d.scores["truncation"])))
     timings["total"] = (time.perf_counter() - t_start) * 1e3
     return DetectionResult(detections, rejections, timings)
+
+
+def verify_known_pose(
+    model: PartModel,
+    T_base_part: np.ndarray,
+    pixels: np.ndarray,
+    seg: SceneSegmentation,
+    depth: np.ndarray,
+    camera: Camera,
+    T_base_camera: np.ndarray,
+    params: DetectParams,
+) -> verify.Verdict:
+    """Would a known pose (a ground truth) pass verification on the segment holding most of these
+    pixels? For benchmarks: a part rejected although its true pose passes is the pipeline's miss;
+    one whose true pose fails too is a part the data do not support (every thin face a mixed pixel)."""
+    pixels = np.asarray(pixels)
+    if not seg.segments or not len(pixels):
+        return verify.Verdict(False, "no segment", {})
+    segment = max(seg.segments, key=lambda s: int(np.isin(s.pixels, pixels).sum()))
+    labels = np.zeros(depth.size, dtype=np.int32)
+    for s in seg.segments:
+        labels[s.pixels] = s.index + 1
+    labels = labels.reshape(depth.shape)
+    blocked = (labels != 0) & (labels != segment.index + 1)
+    return _verify(model, T_base_part, T_base_camera, np.asarray(depth, dtype=np.float64), camera, segment, params,
+                   seg.plane, seg.noise, blocked)
+

@@ -35,7 +35,9 @@ per-part times), ``wall_s``, ``criteria``, ``speedup_vs_baseline`` (baseline med
 cellctl's), ``failures`` (up to 200 records: method, scene kind and index, part, outcome, errors,
 the pipeline's rejection reasons), and ``methods``: per method (``cellctl``, ``baseline``)
 ``parts``, ``success_rate``, ``accepted_wrong_rate``, ``rejected_rate``, ``false_positives``,
-``distractors_accepted``, ``t_err_mm`` / ``r_err_deg`` / ``add_mm`` / ``adds_mm`` as
+``distractors_accepted``, ``rejected_truth_unsupported_rate`` (cellctl: the share of parts that
+were rejected and whose true pose fails verification too; the rest of ``rejected_rate`` are parts
+the data support and the pipeline missed), ``t_err_mm`` / ``r_err_deg`` / ``add_mm`` / ``adds_mm`` as
 {median, p95, max}, ``ms_per_part`` / ``ms_per_frame`` as {median, p95}, ``stages_ms`` (per stage,
 per frame, {median, p95}), ``by_kind`` (single / clutter: the same rates and errors),
 ``by_part`` (per part type), ``rejection_reasons`` (cellctl: per criterion, how many
@@ -59,7 +61,7 @@ import trimesh
 from scipy.spatial import ConvexHull
 
 from drivers.types import CameraIntrinsics
-from perception.detect import detect
+from perception.detect import OVERSIZE_RATIO, detect, segment_scene, verify_known_pose
 from perception.geometry import (
     OPEN3D_RANDOM,
     invert,
@@ -483,6 +485,9 @@ def _summary(rows: list[dict]) -> dict:
         "ms_per_part": _stats([r["ms"] / max(r["n_parts"], 1) for r in rows], ("median", "p95")),
         "ms_per_frame": _stats([r["ms"] for r in rows], ("median", "p95")),
     }
+    if any("truth_unsupported" in r for r in rows):
+        # rejected parts whose true pose fails verification too: the data do not support them
+        out["rejected_truth_unsupported_rate"] = sum(r["truth_unsupported"] for r in rows) / n
     return out
 
 
@@ -498,8 +503,10 @@ def _method_summary(rows: list[dict]) -> dict:
         sub = [{**r, "per_part": [pp for pp in r["per_part"] if pp[0] == name],
                 "errors": [e for e in r["errors"] if e["part"] == name]} for r in rows]
         s = _summary(sub)
-        for k in ("ms_per_part", "ms_per_frame", "false_positives", "distractors_accepted"):
-            s.pop(k)
+        # (the truth check counts per scene, not per part type)
+        for k in ("ms_per_part", "ms_per_frame", "false_positives", "distractors_accepted",
+                  "rejected_truth_unsupported_rate"):
+            s.pop(k, None)
         out["by_part"][name] = s
     reasons: dict[str, int] = {}
     for r in rows:
@@ -542,7 +549,8 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
         ms = (time.perf_counter() - t0) * 1e3
         s = score_scene(scene, dets, models)
         rows["cellctl"].append({**s, "ms": ms, "n_parts": len(scene.parts), "stages": stages, "kind": kind,
-                                "reasons": [r.split(": ", 1)[-1] for r in reasons]})
+                                "reasons": [r.split(": ", 1)[-1] for r in reasons],
+                                "truth_unsupported": _truth_unsupported(scene, s, models, params)})
         _note_failures(failures, "cellctl", scene, s, reasons)
         if config.baseline:
             t0 = time.perf_counter()
@@ -574,6 +582,22 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
     b = report["methods"].get("baseline", {}).get("ms_per_part", {}).get("median")
     report["speedup_vs_baseline"] = (b / c) if (b and c) else None
     return report
+
+
+def _truth_unsupported(scene: BenchScene, scored: dict, models: _Models, params: DetectParams) -> int:
+    """How many of the scene's rejected parts fail verification even at their true pose."""
+    rejected = [t for t, (_, outcome, _) in zip(scene.parts, scored["per_part"], strict=True) if outcome == "rejected"]
+    if not rejected or scene.object_ids is None:
+        return 0
+    largest = max(m.diameter for m in models.models)
+    seg = segment_scene(scene.points_camera, scene.depth, CAMERA, T_BASE_CAMERA, params, BELT,
+                        OVERSIZE_RATIO * largest, models.models)
+    ids = scene.object_ids.ravel()
+    return sum(
+        not verify_known_pose(models.by_name[t.name], t.T_base_object, np.flatnonzero(ids == t.object_id), seg,
+                              scene.depth, CAMERA, T_BASE_CAMERA, params).accepted
+        for t in rejected
+    )
 
 
 def _criteria(reason: str) -> set[str]:
@@ -637,6 +661,11 @@ def format_report(report: dict) -> str:
                 f"{p} {100 * s['success_rate']:.1f}% ok/{100 * s['accepted_wrong_rate']:.1f}% wrong "
                 f"(t med {_f(s['t_err_mm']['median'])} mm, r med {_f(s['r_err_deg']['median'])} deg)"
                 for p, s in m["by_part"].items()))
+        if "rejected_truth_unsupported_rate" in m:
+            lines.append(f"{name} rejected although the true pose verifies: "
+                         f"{100 * (m['rejected_rate'] - m['rejected_truth_unsupported_rate']):.1f}%; rejected, and the true "
+                         f"pose fails verification too (the data do not support it): "
+                         f"{100 * m['rejected_truth_unsupported_rate']:.1f}%")
         if m.get("rejection_reasons"):
             lines.append(f"{name} rejection reasons: " + "; ".join(f"{k} x{v}" for k, v in m["rejection_reasons"].items()))
     sp = report.get("speedup_vs_baseline")

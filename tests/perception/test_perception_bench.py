@@ -145,3 +145,18 @@ def test_split_touching_cuts_a_dotted_gap():
     whole = np.zeros((h, w), dtype=bool)
     whole[10:50, 10:90] = True
     assert len(split_touching(np.flatnonzero(whole.ravel()), (h, w), erode_px=1, min_pixels=200)) == 1
+
+
+def test_the_truth_check_tells_a_missed_part_from_one_the_data_do_not_support(model_cache):
+    """Scored with nothing accepted, every part counts as rejected; the check then asks whether
+    its true pose would have passed verification."""
+    holder = pb._Models((BLANK, BRACKET), model_cache)
+    params = pb.DETECT_PARAMS
+    plain = pb.make_scene(0, "single", holder, "structured_light", 0)
+    assert pb._truth_unsupported(plain, pb.score_scene(plain, [], holder), holder, params) == 0
+    # time of flight, a bracket standing on an edge of its base: the camera sees the narrow edges
+    # of its plates, and 2 mm of edge smear turns nearly every pixel of them into a mixed one
+    thin = pb.make_scene(21, "single", holder, "tof", 0)
+    (truth,) = thin.parts
+    assert truth.name == BRACKET.name and abs(truth.T_base_object[2, 1]) > 0.99, "precondition: standing on edge"
+    assert pb._truth_unsupported(thin, pb.score_scene(thin, [], holder), holder, params) == 1
