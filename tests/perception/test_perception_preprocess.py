@@ -154,3 +154,15 @@ def test_segment_image_outline_matches_the_truth(models):
 def test_resting_pose_helper_puts_parts_on_the_belt():
     T = resting_pose(BRACKET.name, 450.0, 0.0, 0.3)
     assert T[2, 3] == 0.0
+
+
+@pytest.mark.parametrize("size", [3, 5])
+@pytest.mark.parametrize("shape", [(60, 90), (5, 7), (2, 3)])
+def test_median_filter_is_scipys(size, shape):
+    from scipy import ndimage
+
+    from perception.preprocess import median_filter
+
+    image = np.random.default_rng(size).normal(size=shape)
+    image[0, :2] = np.inf  # no return counts as far away
+    assert np.array_equal(median_filter(image, size), ndimage.median_filter(image, size=size))
