@@ -316,7 +316,7 @@ class StampPlacement(Model):
 
 class Acceptance(Model):
     min_inlier_ratio: Ratio = 0.8  # visible model surface explained by the scan
-    max_free_space_violation: Ratio = 0.05  # model surface where the camera saw through
+    max_free_space_violation: Ratio = 0.03  # model surface where the camera saw through
     max_hidden_behind: Ratio = 0.03  # model surface behind the part's own observed surface
     min_normal_agreement: Ratio = 0.9  # seen surface whose normal agrees with the model's
     max_rmse: PositiveLength = 0.5

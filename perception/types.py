@@ -37,7 +37,7 @@ class ModelSpec:
     coarse_voxel_mm: float = 3.0
     fine_voxel_mm: float = 1.0
     min_inlier_ratio: float = 0.8
-    max_free_space_violation: float = 0.05
+    max_free_space_violation: float = 0.03
     max_hidden_behind: float = 0.03
     min_normal_agreement: float = 0.9
     max_rmse_mm: float = 0.5

@@ -92,7 +92,7 @@ def test_blank_symmetry_passes_and_wrong_poses_are_rejected(models, seed):
 def test_reason_names_the_failed_threshold(models):
     sc = demo_scene(BRACKET.name, 5, "structured_light")
     verdict = _check(models, BRACKET.name, sc, _about(sc.T_base_part, (0, 0, 1), 180.0))
-    assert "free-space violation" in verdict.reason and "> 0.050" in verdict.reason
+    assert "free-space violation" in verdict.reason and "> 0.030" in verdict.reason
 
 
 def test_the_wrong_part_type_is_rejected(models):

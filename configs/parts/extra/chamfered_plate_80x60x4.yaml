@@ -22,7 +22,7 @@ stamp:
   tolerance: {position: 0.5 mm, angle: 0.5 deg}
 acceptance:
   min_inlier_ratio: 0.8
-  max_free_space_violation: 0.05
+  max_free_space_violation: 0.03  # true poses: at most 0.013 (time of flight, 100 brackets)
   max_hidden_behind: 0.03  # model surface behind what the camera saw of the part
   min_normal_agreement: 0.9  # seen surface whose normal agrees with the model's
   max_rmse: 0.5 mm
