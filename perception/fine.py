@@ -158,6 +158,11 @@ def _rest_prior(model: PartModel, belt: Plane, T_base_part: np.ndarray, sigma_mm
     return _accumulate(v, np.broadcast_to(-n_part, v.shape), r, w)
 
 
+# The silhouette seen from the camera changes only when the view does: once the camera, in the part
+# frame, has moved less than this since the silhouette was found, it is reused (0.5 mm at 600 mm is
+# 0.05 deg of view; the later iterations move far less, and finding it is ~0.8 ms a step)
+SILHOUETTE_REUSE_MM = 0.5
+
 COARSE_GATE_STRIDE = 3
 COARSE_GATE_MIN_POINTS = 1500  # below this every point is used at every gate
 
@@ -191,6 +196,7 @@ def refine(
     s_rmse = c_rmse = 0.0
     s_in = c_in = 0
     edge_points = edges.points if edges is not None else np.zeros((0, 3))
+    silhouette_from = np.full(3, np.inf)
     for k, gate in enumerate(gates_mm):
         converged = False
         # the wider gates only bring the pose into the basin: a third of the points do that as well
@@ -222,10 +228,13 @@ def refine(
                 s_rmse = float(np.sqrt(np.mean(r**2)))
             # contour: scene silhouette points against the model's silhouette edges for this pose
             if len(e_gate):
-                e, m, sil_idx = silhouette_edges(model, cam)
+                if np.linalg.norm(cam - silhouette_from) > SILHOUETTE_REUSE_MM:
+                    e, m, sil_idx = silhouette_edges(model, cam)
+                    silhouette_from = cam
+                    sil_tree = cKDTree(e) if len(e) else None
                 if len(e):
                     b = transform_points(T_part_base, e_gate)
-                    dist, j = cKDTree(e).query(b, distance_upper_bound=gate)
+                    dist, j = sil_tree.query(b, distance_upper_bound=gate)
                     okc = np.isfinite(dist)
                     c_in = int(okc.sum())
                     if c_in >= 6:
