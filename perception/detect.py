@@ -373,35 +373,34 @@ def _rest(params: DetectParams, plane: Plane | None) -> dict:
     return {"belt": plane, "rest_sigma_mm": params.rest_prior_sigma_mm}
 
 
-def _verify(model, fit, T_base_camera, depth, camera, segment, params, plane=None, noise=None, blocked=None):
-    """Verify a refined pose (fit: a fine.FineResult, or a bare 4x4 pose, as for a known truth)."""
+def frame_limits(params: DetectParams, noise: SensorNoise | None = None) -> verify.Limits:
+    """The verification limits for a frame with this measured noise."""
     noise = noise or SensorNoise()
     max_edge_error, min_coverage, coverage_gate = _outline_limits(params, noise)
-    refinement = None if isinstance(fit, np.ndarray) else fit
-    T = fit if refinement is None else refinement.T_base_part
-    return verify.verify(
-        model,
-        T,
-        T_base_camera,
-        depth,
-        camera,
-        segment.surface,
-        max(params.depth_tolerance_mm, NOISE_TOLERANCE_SIGMAS * noise.depth_mm),
-        params.max_truncation,
-        segment.edges,
-        max_edge_error,
-        min_coverage,
-        edge_band_px=noise.edge_band_px,
-        plane=plane,
-        rmse_floor_mm=NOISE_RMSE_SIGMAS * noise.surface_mm,
-        blocked=blocked,
-        min_edge_height_mm=EDGE_HEIGHT_STEPS * params.plane_distance_mm,
+    return verify.Limits(
+        tolerance_mm=max(params.depth_tolerance_mm, NOISE_TOLERANCE_SIGMAS * noise.depth_mm),
+        max_truncation=params.max_truncation,
+        max_silhouette_error_mm=max_edge_error,
+        min_silhouette_coverage=min_coverage,
         coverage_gate_mm=coverage_gate,
+        min_edge_height_mm=EDGE_HEIGHT_STEPS * params.plane_distance_mm,
+        edge_band_px=noise.edge_band_px,
+        rmse_floor_mm=NOISE_RMSE_SIGMAS * noise.surface_mm,
         max_support_gap_mm=max(params.max_support_gap_mm, SUPPORT_GAP_SIGMAS * noise.depth_mm),
-        rotation_sigma_deg=None if refinement is None else float(np.degrees(np.max(refinement.sigma_mm[:3]))),
         max_rotation_sigma_deg=params.max_rotation_sigma_deg,
         max_rest_tilt_deg=params.max_rest_tilt_deg + REST_TILT_DEG_PER_MM * noise.depth_mm,
         normal_limit_deg=max(MIN_NORMAL_LIMIT_DEG, NORMAL_DEG_PER_MM * noise.depth_mm),
+    )
+
+
+def _verify(model, fit, T_base_camera, depth, camera, segment, params, plane=None, noise=None, blocked=None):
+    """Verify a refined pose (fit: a fine.FineResult, or a bare 4x4 pose, as for a known truth)."""
+    refinement = None if isinstance(fit, np.ndarray) else fit
+    T = fit if refinement is None else refinement.T_base_part
+    return verify.verify(
+        model, T, T_base_camera, depth, camera, segment.surface, frame_limits(params, noise), segment.edges,
+        plane=plane, blocked=blocked,
+        rotation_sigma_deg=None if refinement is None else float(np.degrees(np.max(refinement.sigma_mm[:3]))),
     )
 
 

@@ -18,7 +18,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from perception.geometry import OPEN3D_RANDOM, project, transform_points
+from perception.geometry import project, transform_points
 from perception.types import Camera, EdgeObservations, Plane
 
 log = logging.getLogger(__name__)
@@ -123,12 +123,7 @@ def fit_plane(
         if expected is None:
             raise ValueError("too few points to fit a plane")
         return expected
-    with OPEN3D_RANDOM:
-        o3d.utility.random.seed(seed)
-        model, inliers = _cloud(points).segment_plane(
-            distance_threshold=distance_mm, ransac_n=3, num_iterations=iterations
-        )
-    inl = points[np.asarray(inliers, dtype=np.int64)]
+    inl = points[_ransac_plane_inliers(points, distance_mm, seed, iterations)]
     # Least squares on the inliers: centroid and smallest principal direction.
     centroid = inl.mean(axis=0)
     _, _, vt = np.linalg.svd(inl - centroid, full_matrices=False)
@@ -148,6 +143,31 @@ def fit_plane(
             )
             return expected
     return plane
+
+
+PLANE_SCORE_POINTS = 5000  # the hypotheses are scored on a seeded subset of this many points
+
+
+def _ransac_plane_inliers(points: np.ndarray, distance_mm: float, seed: int, iterations: int) -> np.ndarray:
+    """Indices of the inliers of the plane through 3 points that most of a seeded subset lies on.
+
+    Our own RANSAC rather than open3d's segment_plane: that one runs its iterations on several
+    threads drawing from one generator, so the same seed gave a different belt plane from run to
+    run (a different cut, and everything after it). Vectorised over the hypotheses: ~5 ms.
+    """
+    rng = np.random.default_rng(seed)
+    score_on = points[rng.choice(len(points), min(len(points), PLANE_SCORE_POINTS), replace=False)]
+    a, b, c = (points[rng.integers(0, len(points), iterations)] for _ in range(3))
+    normals = np.cross(b - a, c - a)
+    norm = np.linalg.norm(normals, axis=1)
+    ok = norm > 1e-9  # collinear triplets define no plane
+    normals, a = normals[ok] / norm[ok, None], a[ok]
+    if len(normals) == 0:
+        return np.arange(len(points))
+    offsets = -np.einsum("ij,ij->i", normals, a)
+    counts = (np.abs(score_on @ normals.T + offsets) <= distance_mm).sum(axis=0)
+    best = int(np.argmax(counts))  # the first of equals: deterministic
+    return np.flatnonzero(np.abs(points @ normals[best] + offsets[best]) <= distance_mm)
 
 
 def above_plane(points: np.ndarray, plane: Plane, distance_mm: float) -> np.ndarray:

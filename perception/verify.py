@@ -62,6 +62,25 @@ class Verdict:
     rendering: Rendering | None = None  # the model as the camera sees it at the pose
 
 
+@dataclass(frozen=True)
+class Limits:
+    """What the sensor allows beyond the recipe's own thresholds (ModelSpec). perception.detect
+    derives them from the frame's measured noise; the defaults judge nothing but the recipe."""
+
+    tolerance_mm: float = 1.5  # |observed - rendered| of a depth inlier
+    max_truncation: float = 0.02  # share of the model outside the image
+    max_silhouette_error_mm: float = np.inf
+    min_silhouette_coverage: float = 0.0
+    coverage_gate_mm: float = 1.0  # an outline sample is covered by an observed edge this close
+    min_edge_height_mm: float = 0.0  # outline lower than this above the belt is not asked for
+    edge_band_px: int = 1  # how far the sensor's mixed pixels reach from a depth step
+    rmse_floor_mm: float = 0.0  # the recipe's max_rmse is raised to this (the noise alone)
+    max_support_gap_mm: float = np.inf
+    max_rotation_sigma_deg: float = np.inf
+    max_rest_tilt_deg: float = np.inf
+    normal_limit_deg: float = 10.0  # a seen normal agrees within this
+
+
 def render_model(model: PartModel, T_camera_part: np.ndarray, camera: Camera, margin_px: int = 2) -> Rendering:
     """Raycast the mesh at T_camera_part through the camera's pixels covering its projection.
 
@@ -369,25 +388,12 @@ def _borders_blocked(e, m, plus, T_base_part, T_base_camera, blocked, camera) ->
     return hit
 
 
-def judge(
-    scores: dict[str, float],
-    spec: ModelSpec,
-    max_truncation: float,
-    max_silhouette_error_mm: float = np.inf,
-    min_silhouette_coverage: float = 0.0,
-    rmse_floor_mm: float = 0.0,
-    max_support_gap_mm: float = np.inf,
-    max_rotation_sigma_deg: float = np.inf,
-    max_rest_tilt_deg: float = np.inf,
-) -> Verdict:
-    """Accept only if every threshold of the recipe holds; the reason names each failed one.
-
-    rmse_floor_mm: the rmse the sensor's noise alone gives the segment's points; the recipe's
-    max_rmse is raised to it for a noisier sensor (the other thresholds are shares and outline
-    distances, which the caller scales through the depth tolerance).
-    """
+def judge(scores: dict[str, float], spec: ModelSpec, limits: Limits = Limits()) -> Verdict:
+    """Accept only if every threshold of the recipe and every limit holds; the reason names each
+    failed one. The recipe's max_rmse is raised to limits.rmse_floor_mm, the rmse the sensor's noise
+    alone gives the segment's points."""
     failures = []
-    max_rmse = max(spec.max_rmse_mm, rmse_floor_mm)
+    max_rmse = max(spec.max_rmse_mm, limits.rmse_floor_mm)
     if scores.get("visible_pixels", 0.0) < MIN_VISIBLE_PIXELS:
         failures.append(f"only {scores.get('visible_pixels', 0):.0f} model pixels visible < {MIN_VISIBLE_PIXELS}")
     if scores["inlier_ratio"] < spec.min_inlier_ratio:
@@ -397,16 +403,16 @@ def judge(
             f"free-space violation {scores['free_space_violation']:.3f} > {spec.max_free_space_violation:.3f}"
         )
     gap = scores.get("support_gap_mm", 0.0)
-    if gap < -max_support_gap_mm:
+    if gap < -limits.max_support_gap_mm:
         failures.append(f"model below the belt by {-gap:.1f} mm")
-    elif gap > max_support_gap_mm:
+    elif gap > limits.max_support_gap_mm:
         failures.append(f"model above the belt by {gap:.1f} mm")
-    if scores.get("rest_tilt_deg", 0.0) > max_rest_tilt_deg:
-        failures.append(f"lies on no face: tilted {scores['rest_tilt_deg']:.2f} deg > {max_rest_tilt_deg:.2f} deg")
-    if scores.get("rotation_sigma_deg", 0.0) > max_rotation_sigma_deg:
+    if scores.get("rest_tilt_deg", 0.0) > limits.max_rest_tilt_deg:
+        failures.append(f"lies on no face: tilted {scores['rest_tilt_deg']:.2f} deg > {limits.max_rest_tilt_deg:.2f} deg")
+    if scores.get("rotation_sigma_deg", 0.0) > limits.max_rotation_sigma_deg:
         failures.append(
             f"pose weakly held by the data: rotation sigma {scores['rotation_sigma_deg']:.2f} deg > "
-            f"{max_rotation_sigma_deg:.2f} deg"
+            f"{limits.max_rotation_sigma_deg:.2f} deg"
         )
     if scores.get("hidden_behind_ratio", 0.0) > spec.max_hidden_behind:
         failures.append(
@@ -418,15 +424,15 @@ def judge(
         failures.append(f"rmse {scores['rmse_mm']:.3f} mm > {max_rmse:.3f} mm")
     if scores["fitness"] < spec.min_fitness:
         failures.append(f"fitness {scores['fitness']:.2f} < {spec.min_fitness:.2f}")
-    if scores["truncation"] > max_truncation:
-        failures.append(f"truncated at the image border {scores['truncation']:.2f} > {max_truncation:.2f}")
-    if scores.get("silhouette_error_mm", 0.0) > max_silhouette_error_mm:
+    if scores["truncation"] > limits.max_truncation:
+        failures.append(f"truncated at the image border {scores['truncation']:.2f} > {limits.max_truncation:.2f}")
+    if scores.get("silhouette_error_mm", 0.0) > limits.max_silhouette_error_mm:
         failures.append(
-            f"silhouette error {scores['silhouette_error_mm']:.2f} mm > {max_silhouette_error_mm:.2f} mm"
+            f"silhouette error {scores['silhouette_error_mm']:.2f} mm > {limits.max_silhouette_error_mm:.2f} mm"
         )
-    if scores.get("silhouette_coverage", 1.0) < min_silhouette_coverage:
+    if scores.get("silhouette_coverage", 1.0) < limits.min_silhouette_coverage:
         failures.append(
-            f"silhouette coverage {scores['silhouette_coverage']:.2f} < {min_silhouette_coverage:.2f}"
+            f"silhouette coverage {scores['silhouette_coverage']:.2f} < {limits.min_silhouette_coverage:.2f}"
         )
     return Verdict(not failures, "; ".join(failures) if failures else "ok", scores)
 
@@ -443,30 +449,18 @@ def verify(
     depth: np.ndarray,
     camera: Camera,
     segment_points_base: np.ndarray,
-    tolerance_mm: float,
-    max_truncation: float = 0.02,
+    limits: Limits = Limits(),
     edges: EdgeObservations | None = None,
-    max_silhouette_error_mm: float = np.inf,
-    min_silhouette_coverage: float = 0.0,
-    edge_band_px: int = 1,
     plane: Plane | None = None,
-    rmse_floor_mm: float = 0.0,
     blocked: np.ndarray | None = None,
-    min_edge_height_mm: float = 0.0,
-    coverage_gate_mm: float = 1.0,
-    max_support_gap_mm: float = np.inf,
     rotation_sigma_deg: float | None = None,
-    max_rotation_sigma_deg: float = np.inf,
-    max_rest_tilt_deg: float = np.inf,
-    normal_limit_deg: float = 10.0,
 ) -> Verdict:
     """Render, compare, fit and judge one candidate pose.
 
-    plane: the belt in the base frame; with edge_band_px > 1 it lets compare_depth tell mixed
-    pixels at depth steps from see-through, and the pose must rest on it within
-    max_support_gap_mm (support_gap), flat on a face within max_rest_tilt_deg (rest_tilt). blocked: see silhouette_agreement.
-    rotation_sigma_deg: the fine fit's 1-sigma rotation uncertainty, judged against
-    max_rotation_sigma_deg. normal_limit_deg: see compare_depth.
+    plane: the belt in the base frame; with limits.edge_band_px > 1 it lets compare_depth tell
+    mixed pixels at depth steps from see-through, and the pose must rest on it (support_gap), flat
+    on a face (rest_tilt). blocked: see silhouette_agreement. rotation_sigma_deg: the fine fit's
+    1-sigma rotation uncertainty, judged against limits.max_rotation_sigma_deg.
     """
     T_camera_part = invert(T_base_camera) @ T_base_part
     plane_camera = None
@@ -474,8 +468,9 @@ def verify(
         n_cam = T_base_camera[:3, :3].T @ plane.normal
         plane_camera = Plane(n_cam, plane.d + float(plane.normal @ T_base_camera[:3, 3]))
     rendering = render_model(model, T_camera_part, camera)
-    scores = compare_depth(rendering, depth, camera, tolerance_mm, edge_band_px, plane_camera, blocked, normal_limit_deg)
-    scores.update(segment_fit(model, T_base_part, segment_points_base, tolerance_mm))
+    scores = compare_depth(rendering, depth, camera, limits.tolerance_mm, limits.edge_band_px, plane_camera, blocked,
+                           limits.normal_limit_deg)
+    scores.update(segment_fit(model, T_base_part, segment_points_base, limits.tolerance_mm))
     if rotation_sigma_deg is not None:
         scores["rotation_sigma_deg"] = rotation_sigma_deg
     if plane is not None:
@@ -483,14 +478,9 @@ def verify(
         scores["rest_tilt_deg"] = rest_tilt(model, T_base_part, plane)
     if edges is not None:
         scores.update(silhouette_agreement(model, T_base_part, T_base_camera, edges, blocked=blocked, camera=camera,
-                                           plane=plane, min_edge_height_mm=min_edge_height_mm,
-                                           coverage_gate_mm=coverage_gate_mm))
-    verdict = judge(
-        scores, model.spec, max_truncation, max_silhouette_error_mm, min_silhouette_coverage, rmse_floor_mm,
-        max_support_gap_mm=max_support_gap_mm, max_rotation_sigma_deg=max_rotation_sigma_deg,
-        max_rest_tilt_deg=max_rest_tilt_deg,
-    )
-    return dataclasses.replace(verdict, rendering=rendering)
+                                           plane=plane, min_edge_height_mm=limits.min_edge_height_mm,
+                                           coverage_gate_mm=limits.coverage_gate_mm))
+    return dataclasses.replace(judge(scores, model.spec, limits), rendering=rendering)
 
 
 def support_gap(model: PartModel, T_base_part: np.ndarray, plane: Plane) -> float:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from perception_scenes import (
@@ -19,19 +21,19 @@ from perception_scenes import (
 from perception.detect import detect, segment_scene
 from perception.geometry import pose, rotation_about
 from perception.types import Plane
-from perception.verify import verify
+from perception.verify import Limits, verify
 from sim_drivers.sensor_model import PROFILES, render_frame
 
 BELT = Plane(np.array([0.0, 0.0, 1.0]), 0.0)
 TOL = DEMO_PARAMS.depth_tolerance_mm
+# the outline limits of a fine sensor (perception.detect.frame_limits at low noise)
+OUTLINE = Limits(tolerance_mm=TOL, max_silhouette_error_mm=DEMO_PARAMS.max_silhouette_error_mm,
+                 min_silhouette_coverage=DEMO_PARAMS.min_silhouette_coverage)
 
 
 def _check(models, part, sc, T):
     seg = segment_scene(sc.points_camera, sc.depth, CAMERA, T_BASE_CAMERA, DEMO_PARAMS, BELT).segments[0]
-    return verify(
-        models[part], T, T_BASE_CAMERA, sc.depth, CAMERA, seg.surface, TOL, 0.02, seg.edges,
-        DEMO_PARAMS.max_silhouette_error_mm, DEMO_PARAMS.min_silhouette_coverage,
-    )
+    return verify(models[part], T, T_BASE_CAMERA, sc.depth, CAMERA, seg.surface, OUTLINE, seg.edges)
 
 
 def _about(T, axis, deg, origin=(0.0, 0.0, 0.0)):
@@ -168,9 +170,9 @@ def test_a_pose_must_rest_on_the_belt(models):
     seg = segment_scene(sc.points_camera, sc.depth, CAMERA, T_BASE_CAMERA, DEMO_PARAMS, BELT).segments[0]
 
     def check(Tc):
-        return verify(models[BRACKET.name], Tc, T_BASE_CAMERA, sc.depth, CAMERA, seg.surface, TOL, 0.02, seg.edges,
-                      DEMO_PARAMS.max_silhouette_error_mm, DEMO_PARAMS.min_silhouette_coverage, plane=BELT,
-                      max_support_gap_mm=DEMO_PARAMS.max_support_gap_mm)
+        limits = dataclasses.replace(OUTLINE, max_support_gap_mm=DEMO_PARAMS.max_support_gap_mm)
+        return verify(models[BRACKET.name], Tc, T_BASE_CAMERA, sc.depth, CAMERA, seg.surface, limits, seg.edges,
+                      plane=BELT)
 
     ok = check(T)
     assert ok.accepted, ok.reason
@@ -196,8 +198,8 @@ def test_a_pose_must_lie_flat_on_a_face(models):
     on_its_side = _about(T, (1, 0, 0), 90.0, (0.0, 25.0, 0.0))
     assert rest_tilt(model, on_its_side, BELT) < 0.01
     seg = segment_scene(sc.points_camera, sc.depth, CAMERA, T_BASE_CAMERA, DEMO_PARAMS, BELT).segments[0]
-    rolled = verify(model, _about(T, (1, 0, 0), 1.2), T_BASE_CAMERA, sc.depth, CAMERA, seg.surface, TOL, 0.02,
-                    plane=BELT, max_rest_tilt_deg=DEMO_PARAMS.max_rest_tilt_deg)
+    rolled = verify(model, _about(T, (1, 0, 0), 1.2), T_BASE_CAMERA, sc.depth, CAMERA, seg.surface,
+                    Limits(tolerance_mm=TOL, max_rest_tilt_deg=DEMO_PARAMS.max_rest_tilt_deg), plane=BELT)
     assert "lies on no face: tilted 1.20 deg > 0.50 deg" in rolled.reason
 
 
@@ -208,11 +210,12 @@ def test_a_pose_the_data_holds_loosely_is_rejected_by_name():
     scores = {"visible_pixels": 5000.0, "inlier_ratio": 0.98, "free_space_violation": 0.0, "rmse_mm": 0.1,
               "fitness": 0.99, "truncation": 0.0, "hidden_behind_ratio": 0.0}
     spec = ModelSpec(name="p", mesh_path=BRACKET.mesh_path)
-    assert judge({**scores, "rotation_sigma_deg": 0.05}, spec, 0.02, max_rotation_sigma_deg=0.15).accepted
-    loose = judge({**scores, "rotation_sigma_deg": 0.22}, spec, 0.02, max_rotation_sigma_deg=0.15)
+    held = Limits(max_rotation_sigma_deg=0.15)
+    assert judge({**scores, "rotation_sigma_deg": 0.05}, spec, held).accepted
+    loose = judge({**scores, "rotation_sigma_deg": 0.22}, spec, held)
     assert not loose.accepted
     assert loose.reason == "pose weakly held by the data: rotation sigma 0.22 deg > 0.15 deg"
-    behind = judge({**scores, "hidden_behind_ratio": 0.06}, spec, 0.02)
+    behind = judge({**scores, "hidden_behind_ratio": 0.06}, spec)
     assert behind.reason == "model behind the observed surface 0.060 > 0.030"
 
 
@@ -274,5 +277,5 @@ def test_a_face_turned_within_the_depth_tolerance_fails_the_normal_check():
     assert turned["normal_agreement"] == 0.0
     assert turned["normal_error_deg"] == pytest.approx(6.0, abs=0.05)
     scores = {**turned, "rmse_mm": 0.1, "fitness": 1.0, "visible_pixels": 500.0}
-    verdict = judge(scores, ModelSpec(name="p", mesh_path=BRACKET.mesh_path), 0.02)
+    verdict = judge(scores, ModelSpec(name="p", mesh_path=BRACKET.mesh_path))
     assert "normal agreement 0.00 < 0.90" in verdict.reason
