@@ -54,7 +54,6 @@ NOISY_SENSOR_MM, NOISY_SMOOTH_PX = 1.0, 5  # depth noise above which segments ar
 # The surface returns used for fitting keep this far from the outline: mixed pixels of a smeared
 # tall step (2 mm sigma) pull the fit (a bracket on its side came out 1.4 mm / 1.8 deg off).
 CORE_ERODE_PX, NOISY_CORE_ERODE_PX = 2, 5
-MAX_EDGE_OBSERVATIONS = 6000  # keeps the fine stage bounded on clutter
 
 
 class _Timer:
@@ -245,10 +244,7 @@ def build_segment(
         depth, camera, T_base_camera, plane, pixels, jump_mm=params.plane_distance_mm, exclude=others,
         smooth_px=NOISY_SMOOTH_PX if noisy else 0, erode_px=NOISY_CORE_ERODE_PX if noisy else CORE_ERODE_PX,
     )
-    edges = seg_img.edges
-    if len(edges.points) > MAX_EDGE_OBSERVATIONS:
-        step = int(np.ceil(len(edges.points) / MAX_EDGE_OBSERVATIONS))
-        edges = EdgeObservations(edges.points[::step])
+    edges = seg_img.edges  # all of them: the outline coverage needs them one pixel apart
     points = _block_average(depth, camera, T_base_camera, seg_img.core, params.voxel_mm)
     if len(points) < 10:
         return None

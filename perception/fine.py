@@ -163,6 +163,10 @@ def _rest_prior(model: PartModel, belt: Plane, T_base_part: np.ndarray, sigma_mm
 # 0.05 deg of view; the later iterations move far less, and finding it is ~0.8 ms a step)
 SILHOUETTE_REUSE_MM = 0.5
 
+# The fit uses at most this many edge observations (bounded time on clutter); verification uses
+# them all, as its coverage test needs them about a pixel apart along the outline
+MAX_FIT_EDGES = 6000
+
 COARSE_GATE_STRIDE = 3
 COARSE_GATE_MIN_POINTS = 1500  # below this every point is used at every gate
 
@@ -196,6 +200,8 @@ def refine(
     s_rmse = c_rmse = 0.0
     s_in = c_in = 0
     edge_points = edges.points if edges is not None else np.zeros((0, 3))
+    if len(edge_points) > MAX_FIT_EDGES:
+        edge_points = edge_points[:: int(np.ceil(len(edge_points) / MAX_FIT_EDGES))]
     silhouette_from = np.full(3, np.inf)
     for k, gate in enumerate(gates_mm):
         converged = False

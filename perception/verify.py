@@ -353,14 +353,35 @@ def silhouette_agreement(
         outer &= plane.signed_distance(transform_points(T_base_part, e)) >= min_edge_height_mm
     if blocked is not None and camera is not None and outer.any():
         outer &= ~_borders_blocked(e, m, plus, T_base_part, T_base_camera, blocked, camera)
-    d_back, _ = (
-        cKDTree(b).query(e[outer], distance_upper_bound=coverage_gate_mm) if outer.any() else (np.zeros(0), None)
-    )
+    covered = np.zeros(0, dtype=bool)
+    if outer.any():
+        T_camera_part = invert(T_base_camera) @ T_base_part
+        outline_camera = transform_points(T_camera_part, e[outer])
+        z0 = float(np.median(outline_camera[:, 2]))
+        seen_at = _ray_coordinates(transform_points(T_camera_part, b), z0)
+        model_at = _ray_coordinates(outline_camera, z0)
+        d_back, _ = cKDTree(seen_at).query(model_at, distance_upper_bound=coverage_gate_mm)
+        covered = np.isfinite(d_back)
     return {
         "silhouette_error_mm": float(1.4826 * np.median(across)) if ok.any() else float("inf"),
-        "silhouette_coverage": float(np.isfinite(d_back).mean()) if outer.any() else 0.0,
+        "silhouette_coverage": float(covered.mean()) if outer.any() else 0.0,
         "silhouette_matched": float(ok.mean()),
     }
+
+
+# An observed edge point takes the depth of the surface a few pixels inward of the step (the step's
+# own pixels may be mixed), which on a sloped face is up to ~1 mm off the outline's depth while its
+# place in the image is within half a pixel. Coverage therefore weighs depth this much less.
+COVERAGE_DEPTH_WEIGHT = 1.0 / 3.0
+
+
+def _ray_coordinates(points_camera: np.ndarray, z0: float) -> np.ndarray:
+    """(N, 3): the image position scaled to mm at depth z0, and the depth weighted by
+    COVERAGE_DEPTH_WEIGHT (a coverage gate g then admits g across the ray and g / weight along it)."""
+    z = points_camera[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lateral = points_camera[:, :2] / z[:, None] * z0
+    return np.column_stack([lateral, z * COVERAGE_DEPTH_WEIGHT])
 
 
 BLOCKED_PROBE_PX = (2.0, 4.0)  # where beyond the outline a touching neighbour would show

@@ -279,3 +279,26 @@ def test_a_face_turned_within_the_depth_tolerance_fails_the_normal_check():
     scores = {**turned, "rmse_mm": 0.1, "fitness": 1.0, "visible_pixels": 500.0}
     verdict = judge(scores, ModelSpec(name="p", mesh_path=BRACKET.mesh_path))
     assert "normal agreement 0.00 < 0.90" in verdict.reason
+
+
+def test_outline_coverage_weighs_an_edges_depth_less_than_its_place_in_the_image(models):
+    """An observed edge point takes the depth of the surface a few pixels inward, which on a
+    sloped face is ~1 mm off the outline's depth; its place in the image is within half a pixel."""
+    from perception.fine import silhouette_edges
+    from perception.geometry import invert, transform_points
+    from perception.types import EdgeObservations
+    from perception.verify import silhouette_agreement
+
+    model = models[BRACKET.name]
+    T = pose(rotation_about((0, 0, 1), 0.5), (450.0, 10.0, 0.0)) @ rotation_about((1, 0, 0), np.radians(25.0))
+    cam = transform_points(invert(T), T_BASE_CAMERA[:3, 3][None])[0]
+    e, m, _ = silhouette_edges(model, cam)
+    ray = (e - cam) / np.linalg.norm(e - cam, axis=1, keepdims=True)
+
+    def coverage(points_part):
+        edges = EdgeObservations(transform_points(T, points_part))
+        return silhouette_agreement(model, T, T_BASE_CAMERA, edges)["silhouette_coverage"]
+
+    assert coverage(e) == pytest.approx(1.0)
+    assert coverage(e + 1.2 * ray) == pytest.approx(1.0)  # 1.2 mm deeper along the ray: the same edge
+    assert coverage(e + 1.5 * m) < 0.1  # 1.5 mm across it in the image: not the outline
