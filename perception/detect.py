@@ -434,11 +434,14 @@ def _disambiguate(best, segment, depth, camera, T_base_camera, params, plane, no
         v = _verify(best.model, r, T_base_camera, depth, camera, segment, params, plane, noise, blocked)
         twin = Candidate(best.model, r.T_base_part, v, "near-symmetry", r)
         twins.append(twin)
-        if not v.accepted or twin.quality < best.quality - AMBIGUITY_MARGIN:
-            continue
-        if twin.quality > best.quality + AMBIGUITY_MARGIN:
+        if twin.quality < best.quality - AMBIGUITY_MARGIN:
+            continue  # the data tell them apart
+        if v.accepted and twin.quality > best.quality + AMBIGUITY_MARGIN:
             best = twin  # its twins are checked in turn below (a group: the loop sees them all)
             continue
+        # a twin the depth explains as well is a rival even when a limit rejects it: a chamfered
+        # plate flipped on time of flight was accepted because its true twin (quality 0.94 against
+        # 0.93) missed the outline limit by a hundredth of a millimetre
         reason = (f"ambiguous: turned by a near-symmetry the pose explains the scene as well (quality "
                   f"{twin.quality:.3f} vs {best.quality:.3f}); the feature that tells them apart is not seen")
         ambiguous = verify.Verdict(False, reason, dict(best.verdict.scores), best.verdict.rendering)

@@ -92,3 +92,20 @@ def test_hidden_corners_are_rejected_as_ambiguous_never_turned(plate):
             outcomes.append(next((c.verdict.reason for c in cands if c.verdict.reason.startswith("ambiguous")),
                                  "rejected otherwise"))
     assert any(o.startswith("ambiguous") for o in outcomes), outcomes
+
+
+def test_a_twin_the_depth_explains_as_well_makes_the_pose_ambiguous_even_if_a_limit_rejects_it(model_cache, plate):
+    """Time of flight smears the chamfer into the belt. In this cluttered bench scene the plate's
+    flipped pose verified, and its true twin explained the depth as well (quality 0.94 against
+    0.93) but missed the outline limit by a hundredth of a millimetre: that twin is a rival all
+    the same, and the pose is rejected as ambiguous instead of accepted flipped."""
+    from sim_drivers import perception_bench as pb
+
+    holder = pb._Models((plate.spec,), model_cache)
+    scene = pb.make_scene(5, "clutter", holder, "tof", 0)
+    result = detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS,
+                    expected_plane=pb.BELT)
+    outcomes = [o for _, o, _ in pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections],
+                                                   holder)["per_part"]]
+    assert "accepted_wrong" not in outcomes, outcomes
+    assert any(r.reason.startswith("ambiguous") for r in result.rejections)
