@@ -471,9 +471,7 @@ def match_segment(
     timer = _Timer()
     cam_pos = T_base_camera[:3, 3]
     t = time.perf_counter()
-    blocked = None
-    if foreground_labels is not None:
-        blocked = (foreground_labels != 0) & (foreground_labels != segment.index + 1)
+    blocked = None if foreground_labels is None else _others(foreground_labels, segment)
     # Next to a touching neighbour the fine fit can come out biased (a bracket on its side rolled
     # 1.0-1.2 deg about its long axis in stereo clutter). That used to be kept out by checking every
     # pixel there, without the edge band, which rejected 18 % of stereo clutter parts that were
@@ -668,6 +666,20 @@ def _labels_near(pixels: np.ndarray, labels: np.ndarray, reach_px: int) -> set[i
     return {int(k) for k in np.unique(labels[window][grown & ~own]) if k != 0}
 
 
+def _foreground_labels(segments: Sequence[SceneSegment], shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) int image: segment index + 1 on each segment's foreground, 0 elsewhere (later,
+    smaller pieces win overlaps)."""
+    labels = np.zeros(shape, dtype=np.int32)
+    for segment in segments:
+        labels.ravel()[segment.pixels] = segment.index + 1
+    return labels
+
+
+def _others(labels: np.ndarray, segment: SceneSegment) -> np.ndarray:
+    """(H, W) bool: the foreground of every segment but this one (where its outline cannot show)."""
+    return (labels != 0) & (labels != segment.index + 1)
+
+
 @dataclass
 class _Work:
     segment: SceneSegment
@@ -689,9 +701,7 @@ class _FrameMatcher:
         self.seg, self.camera, self.T_base_camera = seg, camera, T_base_camera
         self.depth = np.asarray(depth, dtype=np.float64)
         self.models, self.params, self.timings = models, params, timings
-        self.labels = np.zeros(self.depth.shape, dtype=np.int32)
-        for segment in seg.segments:
-            self.labels.ravel()[segment.pixels] = segment.index + 1  # later (smaller) pieces win overlaps
+        self.labels = _foreground_labels(seg.segments, self.depth.shape)
         self.claimed = np.zeros(self.depth.shape, dtype=bool)
         self.reach_px = seg.noise.edge_band_px + CLAIM_MARGIN_PX
         self.by_label = {s.index + 1: s for s in seg.segments}
@@ -843,11 +853,7 @@ def verify_known_pose(
     if not seg.segments or not len(pixels):
         return verify.Verdict(False, "no segment", {})
     segment = max(seg.segments, key=lambda s: int(np.isin(s.pixels, pixels).sum()))
-    labels = np.zeros(depth.size, dtype=np.int32)
-    for s in seg.segments:
-        labels[s.pixels] = s.index + 1
-    labels = labels.reshape(depth.shape)
-    blocked = (labels != 0) & (labels != segment.index + 1)
+    blocked = _others(_foreground_labels(seg.segments, depth.shape), segment)
     return _verify(model, T_base_part, T_base_camera, np.asarray(depth, dtype=np.float64), camera, segment, params,
                    seg.plane, seg.noise, blocked)
 

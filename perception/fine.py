@@ -21,7 +21,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from perception.geometry import invert, se3_exp, transform_points
-from perception.models import mesh_scene, rest_contacts, rest_facet_normals
+from perception.models import mesh_scene, nearest_rest_facet, rest_contacts
 from perception.types import EdgeObservations, PartModel, Plane
 
 # A silhouette edge: one adjacent face looks towards the camera, the other is turned away or so
@@ -151,7 +151,7 @@ def _rest_prior(model: PartModel, belt: Plane, T_base_part: np.ndarray, sigma_mm
     R_pb = T_base_part[:3, :3].T
     n_part = R_pb @ belt.normal  # belt normal in the part frame (up, towards the camera)
     d_part = float(belt.normal @ T_base_part[:3, 3] + belt.d)
-    facet = int(np.argmax(rest_facet_normals(model) @ -n_part))
+    facet, _ = nearest_rest_facet(model, -n_part)
     v = rest_contacts(model, facet)
     r = v @ n_part + d_part  # height of each contact point above the belt
     w = np.full(len(v), 1.0 / (sigma_mm**2 * len(v)))

@@ -74,6 +74,14 @@ def rest_facet_normals(model: PartModel) -> np.ndarray:
     return _rest_facets(model)[0]
 
 
+def nearest_rest_facet(model: PartModel, down_part: np.ndarray) -> tuple[int, float]:
+    """The rest facet whose outward normal is nearest to `down_part` (the belt's downward normal in
+    the part frame, unit), and the cosine between them."""
+    cos = rest_facet_normals(model) @ down_part
+    facet = int(np.argmax(cos))
+    return facet, float(cos[facet])
+
+
 def rest_contacts(model: PartModel, facet: int) -> np.ndarray:
     """(K, 3) hull vertices (part frame) in the plane of one rest facet: where it touches the belt."""
     _, vertices, touches = _rest_facets(model)

@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 
 from perception.fine import outline_sides, silhouette_edges
 from perception.geometry import invert, project, transform_points
-from perception.models import mesh_scene, rest_facet_normals
+from perception.models import mesh_scene, nearest_rest_facet
 from perception.types import Camera, EdgeObservations, ModelSpec, PartModel, Plane
 
 MIN_VISIBLE_PIXELS = 100
@@ -123,7 +123,7 @@ def compare_depth(
     edge_band_px: int = 1,
     plane_camera: Plane | None = None,
     blocked: np.ndarray | None = None,
-    normal_limit_deg: float = 10.0,
+    normal_limit_deg: float = Limits.normal_limit_deg,
 ) -> dict[str, float]:
     """Per-pixel agreement of a rendering with the observed depth image (NaN = no return).
 
@@ -524,5 +524,5 @@ def rest_tilt(model: PartModel, T_base_part: np.ndarray, plane: Plane) -> float:
     axis still touches it (support gap -0.4 mm), but lies on no face. On a belt a part lies flat.
     """
     down = -(T_base_part[:3, :3].T @ plane.normal)  # the belt's downward normal, part frame
-    cos = float(np.clip(np.max(rest_facet_normals(model) @ down), -1.0, 1.0))
-    return float(np.degrees(np.arccos(cos)))
+    _, cos = nearest_rest_facet(model, down)
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
