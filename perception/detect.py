@@ -154,20 +154,28 @@ def segment_scene(
     d_cam = plane.d + float(plane.normal @ T_base_camera[:3, 3])
     above = np.flatnonzero(pts_cam @ n_cam + d_cam > params.plane_distance_mm)
     t = timer.add("plane", t)
+    cam_depth = np.asarray(depth, dtype=np.float64)
+    noise_mm = preprocess.estimate_depth_noise(cam_depth)
+    noisy = noise_mm > NOISY_SENSOR_MM
+    if noisy:
+        # most of what survives the belt cut is scattered belt noise (a sixth of the belt at 1.5 mm
+        # sigma): dropping it in the image first leaves a third as many returns to transform
+        dense = preprocess.dense_returns(preprocess.pixel_indices(pts_cam[above], camera), cam_depth.shape)
+        above = above[dense]
+    t = timer.add("noise", t)
     pts, idx = preprocess.crop_to_roi(pts_cam[above], T_base_camera, params.roi_min, params.roi_max)
     pix = preprocess.pixel_indices(pts_cam[above[idx]], camera)
     t = timer.add("crop", t)
-    cam_depth = np.asarray(depth, dtype=np.float64)
-    noise_mm = preprocess.estimate_depth_noise(cam_depth)
-    if noise_mm > NOISY_SENSOR_MM:
-        dense = preprocess.dense_returns(pix, cam_depth.shape)
-        pts, pix = pts[dense], pix[dense]
-    t = timer.add("noise", t)
 
     voxel_mm = _grouping_voxel_mm(params)
     centroids, voxel_of = preprocess.voxel_grid(pts, voxel_mm)
     t = timer.add("voxel", t)
-    keep = preprocess.statistical_inliers(centroids, params.outlier_neighbors, params.outlier_std_ratio)
+    if noisy:
+        # the dense-returns test above is the image's stronger form of the statistical filter: a
+        # return alone in its window (a flying pixel, a belt survivor) is already gone
+        keep = np.arange(len(centroids))
+    else:
+        keep = preprocess.statistical_inliers(centroids, params.outlier_neighbors, params.outlier_std_ratio)
     t = timer.add("outliers", t)
     # a surface seen from above covers (voxel)^-2 voxels: the minimum cluster keeps its area
     min_points = max(int(round(params.min_cluster_points * (params.voxel_mm / voxel_mm) ** 2)), 1)
@@ -415,6 +423,7 @@ def _surroundings(
 
 
 AMBIGUITY_MARGIN = 0.01  # quality a pose must beat its near-symmetric twin by to be told from it
+AMBIGUOUS = "ambiguous"  # how the reason of a pose not told from its twin starts
 
 
 def _disambiguate(best, segment, depth, camera, T_base_camera, params, plane, noise, blocked):
@@ -442,7 +451,7 @@ def _disambiguate(best, segment, depth, camera, T_base_camera, params, plane, no
         # a twin the depth explains as well is a rival even when a limit rejects it: a chamfered
         # plate flipped on time of flight was accepted because its true twin (quality 0.94 against
         # 0.93) missed the outline limit by a hundredth of a millimetre
-        reason = (f"ambiguous: turned by a near-symmetry the pose explains the scene as well (quality "
+        reason = (f"{AMBIGUOUS}: turned by a near-symmetry the pose explains the scene as well (quality "
                   f"{twin.quality:.3f} vs {best.quality:.3f}); the feature that tells them apart is not seen")
         ambiguous = verify.Verdict(False, reason, dict(best.verdict.scores), best.verdict.rendering)
         return Candidate(best.model, best.T_base_part, ambiguous, best.source, best.refinement), twins
@@ -617,7 +626,8 @@ CLAIM_MARGIN_PX = 2  # an accepted part claims its silhouette grown by the edge 
 MAX_DERIVED_PIECES = 24  # per frame: pieces cut, left over or joined, beyond the clusters
 JOIN_REACH_PX = 24  # a rejected segment tries joining fragments this close in the image
 JOIN_TRIES = 2  # ... the smallest ones first, at most this many
-JOIN_MIN_FITNESS = 0.95  # share of a joined segment the accepted part must explain
+JOIN_MIN_FITNESS = 0.95  # share of a joined segment the accepted part explains: one part, nothing else
+JOIN_MIN_SHARE = 0.6  # ... or the share of each joined fragment it claims (and the rest is matched again)
 
 
 def _share_claimed(pixels: np.ndarray, claimed: np.ndarray) -> float:
@@ -736,8 +746,9 @@ class _FrameMatcher:
             built = self._build(pieces, segment.pixels)
             if built:  # the pieces stand for the segment: no rejection for it
                 return [_Work(p, next_depth) for p in built]
-            if self._join(segment):
-                return []
+            rest = self._join(segment)
+            if rest is not None:
+                return rest
         self.rejected.append((segment, cands, ms))
         return []
 
@@ -775,8 +786,12 @@ class _FrameMatcher:
         self.timings["segment"] += (time.perf_counter() - t) * 1e3
         return built
 
-    def _join(self, segment: SceneSegment) -> bool:
-        """A rejected segment joined with a nearby unclaimed fragment: accepted together?"""
+    def _join(self, segment: SceneSegment) -> list[_Work] | None:
+        """A rejected segment joined with a nearby unclaimed fragment: accepted together?
+
+        Returns None if not, else the work of what the part leaves of the union (a distractor
+        touching one fragment: in stereo clutter a bracket on its back came apart into its flange
+        and its base, and the base's segment had a distractor's top in it)."""
         near = _labels_near(segment.pixels, self.labels, JOIN_REACH_PX)
         # only fragments that failed alone: a segment that may be a part by itself is left to be one
         rejected = {r[0].index + 1 for r in self.rejected}
@@ -793,12 +808,21 @@ class _FrameMatcher:
             if not built:
                 continue
             best, _, ms = self._match_segment(built[0])
-            # the union must be one part and nothing else: fragments of it explain it all
-            if best is not None and best.verdict.scores["fitness"] >= JOIN_MIN_FITNESS:
+            if best is not None and (best.verdict.scores["fitness"] >= JOIN_MIN_FITNESS
+                                     or self._explains_both(best, segment, other)):
+                t = time.perf_counter()
                 self._accept(built[0], best, ms)
-                return True
+                rest = _unclaimed_pieces(union, self.claimed, self.params.min_cluster_points)
+                self.timings["claim"] += (time.perf_counter() - t) * 1e3
+                return [_Work(p) for p in self._build(rest, union)]
             self.labels.ravel()[union] = saved  # not one part: the two stay what they were
-        return False
+        return None
+
+    def _explains_both(self, best: Candidate, a: SceneSegment, b: SceneSegment) -> bool:
+        """Are both fragments mostly this part? A pose that verifies on the union while one of
+        them lies outside it has not joined anything."""
+        mask = _silhouette_mask(best.verdict.rendering, self.claimed.shape, self.reach_px)
+        return all(_share_claimed(s.pixels, mask) >= JOIN_MIN_SHARE for s in (a, b))
 
 
 def detect(
@@ -848,12 +872,22 @@ def verify_known_pose(
 ) -> verify.Verdict:
     """Would a known pose (a ground truth) pass verification on the segment holding most of these
     pixels? For benchmarks: a part rejected although its true pose passes is the pipeline's miss;
-    one whose true pose fails too is a part the data do not support (every thin face a mixed pixel)."""
+    one whose true pose fails too is a part the data do not support (every thin face a mixed pixel).
+    A near-symmetric part's true pose that passes is then told from its twins as a found pose is:
+    the verdict's reason starts with AMBIGUOUS when a twin explains the data as well."""
     pixels = np.asarray(pixels)
     if not seg.segments or not len(pixels):
         return verify.Verdict(False, "no segment", {})
     segment = max(seg.segments, key=lambda s: int(np.isin(s.pixels, pixels).sum()))
     blocked = _others(_foreground_labels(seg.segments, depth.shape), segment)
-    return _verify(model, T_base_part, T_base_camera, np.asarray(depth, dtype=np.float64), camera, segment, params,
-                   seg.plane, seg.noise, blocked)
+    depth = np.asarray(depth, dtype=np.float64)
+    verdict = _verify(model, T_base_part, T_base_camera, depth, camera, segment, params, seg.plane, seg.noise, blocked)
+    if not verdict.accepted or not near_symmetries(model):
+        return verdict
+    truth = Candidate(model, T_base_part, verdict, "truth")
+    told, _ = _disambiguate(truth, segment, depth, camera, T_base_camera, params, seg.plane, seg.noise, blocked)
+    if told.T_base_part is not T_base_part:
+        return verify.Verdict(False, "a near-symmetric twin explains the data better than the true pose",
+                              dict(told.verdict.scores))
+    return told.verdict
 

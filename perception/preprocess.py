@@ -68,7 +68,8 @@ def dense_returns(
     share = ndimage.uniform_filter(mask.astype(np.float32), window_px, mode="constant")
     core = mask & (share >= min_share)
     if regrow_px > 0:
-        core = mask & ndimage.binary_dilation(core, np.ones((3, 3), dtype=bool), iterations=regrow_px)
+        # a (2r+1)-square maximum is r 3x3 dilations, in one separable pass (2-3x faster)
+        core = mask & ndimage.maximum_filter(core, size=2 * regrow_px + 1, mode="constant", cval=False)
     keep = np.zeros(len(pixels), dtype=bool)
     keep[valid] = core.ravel()[pixels[valid]]
     return keep
@@ -183,6 +184,9 @@ def remove_plane(points: np.ndarray, plane: Plane, distance_mm: float) -> np.nda
     return points[above_plane(points, plane, distance_mm)]
 
 
+CLUSTER_CELLS_PER_LINK = 3  # cells per link distance, see cluster
+
+
 def cluster(
     points: np.ndarray, distance_mm: float, min_points: int, plane: Plane | None = None
 ) -> list[np.ndarray]:
@@ -198,10 +202,23 @@ def cluster(
     coords = points
     if plane is not None:
         coords = points - plane.signed_distance(points)[:, None] * plane.normal[None]
-    pairs = cKDTree(coords).query_pairs(distance_mm, output_type="ndarray")
-    n = len(points)
+    # Points closer than a third of the link distance are linked anyway: one node per cell of that
+    # size (its points' mean). Projected on the plane, a noisy sensor's 3-4 voxel layers fall into
+    # one cell: time of flight had ~20 neighbour pairs per point, and this took half the time.
+    # Measured against linking every point (58 frames, three sensors): the same clusters in 48, in
+    # the others 1-3 fringe voxels of thousands fewer.
+    cell = distance_mm / CLUSTER_CELLS_PER_LINK
+    keys = np.floor(coords / cell).astype(np.int64)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    _, node_of, size = np.unique((keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2],
+                                 return_inverse=True, return_counts=True)
+    nodes = np.stack([np.bincount(node_of, coords[:, k]) for k in range(3)], axis=1) / size[:, None]
+    pairs = cKDTree(nodes).query_pairs(distance_mm, output_type="ndarray")
+    n = len(nodes)
     graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
+    _, node_labels = connected_components(graph, directed=False)
+    labels = node_labels[node_of]
     counts = np.bincount(labels)
     order = np.argsort(-counts, kind="stable")
     return [np.flatnonzero(labels == lab) for lab in order if counts[lab] >= min_points]
@@ -323,7 +340,9 @@ def segment_image(
     # drop some of them; pixels next to the segment are considered again here.
     near = ndimage.binary_dilation(mask, iterations=pad - 1)
     hm = np.where(near & np.isfinite(height), height, 0.0)
-    smoothed = median_filter(hm, max(3, smooth_px))
+    size = max(3, smooth_px)
+    # (beyond half a window from `near` every window is all zeros: the median there is 0)
+    smoothed = median_filter(hm, size, _grown(near, size // 2), fill=0.0)
     top = ndimage.maximum_filter(smoothed, size=2 * pad - 1)
     # a noisy sensor (smooth_px > 0): pixels are classified by their neighbourhood's median
     # height, or the outline frays by the noise and the maximum biases the top (and so the
@@ -340,7 +359,9 @@ def segment_image(
     reach = pad - 1  # look past the mixed pixels of a smeared step for the background
     if smooth_px > 0:
         # the steps are judged on the median depth too (no return counts as far away)
-        D = median_filter(np.where(np.isfinite(D), D, np.inf), smooth_px)
+        # (only next to the foreground, inside `near`, is D read: the pairs p, q across the
+        # outline, the returns inward of it, the core's neighbours)
+        D = median_filter(np.where(np.isfinite(D), D, np.inf), smooth_px, _grown(near, 1))
         D[~np.isfinite(D)] = np.nan
     Dpad = np.pad(D, reach, constant_values=np.nan)
     for du, dv in ((1, 0), (-1, 0), (0, 1), (0, -1)):
@@ -390,14 +411,30 @@ def segment_image(
     return SegmentImage(fg_flat, core_flat, edges, int(mixed.sum()), int(boundary.sum()))
 
 
-def median_filter(image: np.ndarray, size: int) -> np.ndarray:
+def _grown(mask: np.ndarray, r: int) -> np.ndarray:
+    """The mask grown by r pixels in every direction, diagonals too (a (2r+1)-square window)."""
+    return ndimage.maximum_filter(mask, size=2 * r + 1, mode="constant", cval=False)
+
+
+def median_filter(image: np.ndarray, size: int, where: np.ndarray | None = None, fill: float = np.nan) -> np.ndarray:
     """ndimage.median_filter(image, size) (same result, edges mirrored the same way), 2-3x faster:
     one partition over the size x size window view instead of scipy's rank filter, which took
-    17 ms for a 5 x 5 median over a 220 x 220 segment window."""
+    17 ms for a 5 x 5 median over a 220 x 220 segment window. With `where` ((H, W) bool) only
+    those pixels are computed, the others are `fill`: a segment fills a fraction of its window."""
     r = size // 2
+    k = size * size // 2
     padded = np.pad(image, r, mode="symmetric")
-    windows = sliding_window_view(padded, (size, size)).reshape(*image.shape, size * size)
-    return np.partition(windows, size * size // 2, axis=2)[:, :, size * size // 2]
+    view = sliding_window_view(padded, (size, size))
+    if where is None:
+        windows = view.reshape(*image.shape, size * size)  # (a copy: the view is not contiguous)
+        windows.partition(k, axis=2)
+        return windows[:, :, k]
+    ys, xs = np.nonzero(where)
+    windows = view[ys, xs].reshape(len(ys), size * size)
+    windows.partition(k, axis=1)
+    out = np.full(image.shape, fill, dtype=windows.dtype)
+    out[ys, xs] = windows[:, k]
+    return out
 
 
 def split_touching(pixels: np.ndarray, shape: tuple[int, int], erode_px: int = 1, min_pixels: int = 200) -> list[np.ndarray]:

@@ -32,12 +32,13 @@ closest-point distance. ``ms_per_part`` is a frame's wall time divided by its gr
 JSON report (``cell bench perception --json``), top level: ``profile``, ``scenes`` (all scenes),
 ``single_scenes``, ``clutter_scenes``, ``seed``, ``models``, ``model_prep_ms`` (once, not in the
 per-part times), ``wall_s``, ``criteria``, ``speedup_vs_baseline`` (baseline median ms per part /
-cellctl's), ``failures`` (up to 200 records: method, scene kind and index, part, outcome, errors,
+cellctl's), ``failures`` (up to 200 records per method: method, scene kind and index, part, outcome, errors,
 the pipeline's rejection reasons), and ``methods``: per method (``cellctl``, ``baseline``)
 ``parts``, ``success_rate``, ``accepted_wrong_rate``, ``rejected_rate``, ``false_positives``,
 ``distractors_accepted``, ``rejected_truth_unsupported_rate`` (cellctl: the share of parts that
-were rejected and whose true pose fails verification too; the rest of ``rejected_rate`` are parts
-the data support and the pipeline missed), ``t_err_mm`` / ``r_err_deg`` / ``add_mm`` / ``adds_mm`` as
+were rejected and whose true pose fails verification too), ``rejected_truth_ambiguous_rate``
+(cellctl: rejected parts whose true pose verifies, but so does a near-symmetric twin of it; the
+rest of ``rejected_rate`` are parts the data support and the pipeline missed), ``t_err_mm`` / ``r_err_deg`` / ``add_mm`` / ``adds_mm`` as
 {median, p95, max}, ``ms_per_part`` / ``ms_per_frame`` as {median, p95}, ``stages_ms`` (per stage,
 per frame, {median, p95}), ``by_kind`` (single / clutter: the same rates and errors),
 ``by_part`` (per part type), ``rejection_reasons`` (cellctl: per criterion, how many
@@ -61,7 +62,7 @@ import trimesh
 from scipy.spatial import ConvexHull
 
 from drivers.types import CameraIntrinsics
-from perception.detect import OVERSIZE_RATIO, detect, segment_scene, verify_known_pose
+from perception.detect import AMBIGUOUS, OVERSIZE_RATIO, detect, segment_scene, verify_known_pose
 from perception.geometry import (
     OPEN3D_RANDOM,
     invert,
@@ -486,8 +487,10 @@ def _summary(rows: list[dict]) -> dict:
         "ms_per_frame": _stats([r["ms"] for r in rows], ("median", "p95")),
     }
     if any("truth_unsupported" in r for r in rows):
-        # rejected parts whose true pose fails verification too: the data do not support them
+        # rejected parts whose true pose fails verification too: the data do not support them;
+        # or passes, but a near-symmetric twin of it too: the data cannot tell them apart
         out["rejected_truth_unsupported_rate"] = sum(r["truth_unsupported"] for r in rows) / n
+        out["rejected_truth_ambiguous_rate"] = sum(r.get("truth_ambiguous", 0) for r in rows) / n
     return out
 
 
@@ -505,7 +508,7 @@ def _method_summary(rows: list[dict]) -> dict:
         s = _summary(sub)
         # (the truth check counts per scene, not per part type)
         for k in ("ms_per_part", "ms_per_frame", "false_positives", "distractors_accepted",
-                  "rejected_truth_unsupported_rate"):
+                  "rejected_truth_unsupported_rate", "rejected_truth_ambiguous_rate"):
             s.pop(k, None)
         out["by_part"][name] = s
     reasons: dict[str, int] = {}
@@ -530,7 +533,7 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
     models = _Models(config.specs, config.cache_dir)
     model_ms = (time.perf_counter() - t_models) * 1e3
     rows: dict[str, list[dict]] = {m: [] for m in METHODS}
-    failures: list[dict] = []
+    failures: dict[str, list[dict]] = {"cellctl": [], "baseline": []}
     plan = [("single", i) for i in range(config.scenes)] + [("clutter", i) for i in range(config.clutter_scenes)]
     t_run = time.perf_counter()
     for kind, i in plan:
@@ -548,10 +551,11 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
             dets, stages, reasons = [], {}, [f"crash: {type(exc).__name__}: {exc}"]
         ms = (time.perf_counter() - t0) * 1e3
         s = score_scene(scene, dets, models)
+        unsupported, ambiguous = _truth_check(scene, s, models, params)
         rows["cellctl"].append({**s, "ms": ms, "n_parts": len(scene.parts), "stages": stages, "kind": kind,
                                 "reasons": [r.split(": ", 1)[-1] for r in reasons],
-                                "truth_unsupported": _truth_unsupported(scene, s, models, params)})
-        _note_failures(failures, "cellctl", scene, s, reasons)
+                                "truth_unsupported": unsupported, "truth_ambiguous": ambiguous})
+        _note_failures(failures["cellctl"], "cellctl", scene, s, reasons)
         if config.baseline:
             t0 = time.perf_counter()
             try:
@@ -562,7 +566,7 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
             ms_b = (time.perf_counter() - t0) * 1e3
             sb = score_scene(scene, [(d.part_name, d.T_base_part) for d in bdets], models)
             rows["baseline"].append({**sb, "ms": ms_b, "n_parts": len(scene.parts), "stages": bms, "kind": kind})
-            _note_failures(failures, "baseline", scene, sb, [])
+            _note_failures(failures["baseline"], "baseline", scene, sb, [])
         if progress:
             progress(kind, i, rows)
     report: dict = {
@@ -576,7 +580,7 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
         "wall_s": time.perf_counter() - t_run,
         "criteria": {"success_t_mm": SUCCESS_MM, "success_r_deg": SUCCESS_DEG, "on_part_ratio": ON_PART_RATIO},
         "methods": {m: _method_summary(r) for m, r in rows.items() if r},
-        "failures": failures[:200],
+        "failures": [f for m in failures.values() for f in m[:FAILURES_KEPT]],
     }
     c = report["methods"]["cellctl"]["ms_per_part"]["median"]
     b = report["methods"].get("baseline", {}).get("ms_per_part", {}).get("median")
@@ -584,20 +588,23 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
     return report
 
 
-def _truth_unsupported(scene: BenchScene, scored: dict, models: _Models, params: DetectParams) -> int:
-    """How many of the scene's rejected parts fail verification even at their true pose."""
+FAILURES_KEPT = 200  # per method in the JSON (the baseline's used to crowd out the pipeline's)
+
+
+def _truth_check(scene: BenchScene, scored: dict, models: _Models, params: DetectParams) -> tuple[int, int]:
+    """Of the scene's rejected parts: how many fail verification even at their true pose, and how
+    many pass it there but cannot be told from a near-symmetric twin. The rest were missed."""
     rejected = [t for t, (_, outcome, _) in zip(scene.parts, scored["per_part"], strict=True) if outcome == "rejected"]
     if not rejected or scene.object_ids is None:
-        return 0
+        return 0, 0
     largest = max(m.diameter for m in models.models)
     seg = segment_scene(scene.points_camera, scene.depth, CAMERA, T_BASE_CAMERA, params, BELT,
                         OVERSIZE_RATIO * largest, models.models)
     ids = scene.object_ids.ravel()
-    return sum(
-        not verify_known_pose(models.by_name[t.name], t.T_base_object, np.flatnonzero(ids == t.object_id), seg,
-                              scene.depth, CAMERA, T_BASE_CAMERA, params).accepted
-        for t in rejected
-    )
+    verdicts = [verify_known_pose(models.by_name[t.name], t.T_base_object, np.flatnonzero(ids == t.object_id), seg,
+                                  scene.depth, CAMERA, T_BASE_CAMERA, params) for t in rejected]
+    ambiguous = sum(v.reason.startswith(AMBIGUOUS) for v in verdicts)
+    return sum(not v.accepted for v in verdicts) - ambiguous, ambiguous
 
 
 def _criteria(reason: str) -> set[str]:
@@ -662,10 +669,11 @@ def format_report(report: dict) -> str:
                 f"(t med {_f(s['t_err_mm']['median'])} mm, r med {_f(s['r_err_deg']['median'])} deg)"
                 for p, s in m["by_part"].items()))
         if "rejected_truth_unsupported_rate" in m:
+            unsupported, ambiguous = m["rejected_truth_unsupported_rate"], m.get("rejected_truth_ambiguous_rate", 0.0)
             lines.append(f"{name} rejected although the true pose verifies: "
-                         f"{100 * (m['rejected_rate'] - m['rejected_truth_unsupported_rate']):.1f}%; rejected, and the true "
-                         f"pose fails verification too (the data do not support it): "
-                         f"{100 * m['rejected_truth_unsupported_rate']:.1f}%")
+                         f"{100 * (m['rejected_rate'] - unsupported - ambiguous):.1f}%; rejected, and the true "
+                         f"pose fails verification too (the data do not support it): {100 * unsupported:.1f}%; "
+                         f"rejected, and a near-symmetric twin of the true pose verifies as well: {100 * ambiguous:.1f}%")
         if m.get("rejection_reasons"):
             lines.append(f"{name} rejection reasons: " + "; ".join(f"{k} x{v}" for k, v in m["rejection_reasons"].items()))
     sp = report.get("speedup_vs_baseline")

@@ -11,8 +11,10 @@ import json
 
 import numpy as np
 import pytest
-from perception_scenes import BLANK, BRACKET
+from perception_scenes import BLANK, BRACKET, REPO
 
+from cell.config_loader import load_recipe
+from cell.vision import model_spec
 from sim_drivers import perception_bench as pb
 
 STATS3 = {"median", "p95", "max"}
@@ -153,10 +155,22 @@ def test_the_truth_check_tells_a_missed_part_from_one_the_data_do_not_support(mo
     holder = pb._Models((BLANK, BRACKET), model_cache)
     params = pb.DETECT_PARAMS
     plain = pb.make_scene(0, "single", holder, "structured_light", 0)
-    assert pb._truth_unsupported(plain, pb.score_scene(plain, [], holder), holder, params) == 0
+    assert pb._truth_check(plain, pb.score_scene(plain, [], holder), holder, params) == (0, 0)
     # time of flight, a bracket standing on an edge of its base: the camera sees the narrow edges
     # of its plates, and 2 mm of edge smear turns nearly every pixel of them into a mixed one
     thin = pb.make_scene(21, "single", holder, "tof", 0)
     (truth,) = thin.parts
     assert truth.name == BRACKET.name and abs(truth.T_base_object[2, 1]) > 0.99, "precondition: standing on edge"
-    assert pb._truth_unsupported(thin, pb.score_scene(thin, [], holder), holder, params) == 1
+    assert pb._truth_check(thin, pb.score_scene(thin, [], holder), holder, params) == (1, 0)
+
+
+def test_the_truth_check_tells_a_part_whose_twin_verifies_as_well(model_cache):
+    """A plate with one chamfered corner on time of flight: the 10 mm chamfer is smeared into the
+    belt, so its true pose verifies and so does the pose turned by its near-symmetry. That part
+    is neither missed nor unsupported by the data; it is ambiguous."""
+    plate = model_spec(load_recipe(REPO / "configs" / "parts" / "extra" / "chamfered_plate_80x60x4.yaml"))
+    holder = pb._Models((plate,), model_cache)
+    scene = pb.make_scene(2, "single", holder, "tof", 0)
+    assert pb._truth_check(scene, pb.score_scene(scene, [], holder), holder, pb.DETECT_PARAMS) == (0, 1)
+    seen = pb.make_scene(1, "single", holder, "tof", 0)  # here the chamfer is seen: the truth is told apart
+    assert pb._truth_check(seen, pb.score_scene(seen, [], holder), holder, pb.DETECT_PARAMS) == (0, 0)

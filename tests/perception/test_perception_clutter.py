@@ -107,3 +107,22 @@ def test_a_flange_top_merged_with_a_distractor_does_not_hide_the_bracket(holder)
     outcomes = _outcomes(scene, holder)
     assert "accepted_wrong" not in outcomes, outcomes
     assert outcomes.count("success") == len(scene.parts), outcomes
+
+
+def test_a_fragment_joined_with_a_distractors_segment_is_found_and_the_distractor_left_over(holder):
+    """A bracket on its back comes apart into two segments (its flange, and its base with a
+    touching distractor's top in it). Neither verifies alone; joined, the bracket verifies but
+    explains only four fifths of the union. It is accepted because it claims most of each
+    fragment, and what it leaves (the distractor) is matched again and rejected."""
+    scene = pb.make_scene(40, "clutter", holder, "stereo", seed=0)
+    ids = scene.object_ids.ravel()
+    distractors = {int(i) for i in ids if i >= 1000}
+    segments = _segments(scene, holder)
+    split = [t for t in scene.parts
+             if sum(1 for s in segments if (ids[s.pixels] == t.object_id).sum() > 500) >= 2
+             and any((ids[s.pixels] == t.object_id).sum() > 500 and (ids[s.pixels] == d).sum() > 500
+                     for s in segments for d in distractors)]
+    assert split, "precondition: a part in two segments, one of them shared with a distractor"
+    outcomes = dict(zip([t.object_id for t in scene.parts], _outcomes(scene, holder), strict=True))
+    assert "accepted_wrong" not in outcomes.values(), outcomes
+    assert all(outcomes[t.object_id] == "success" for t in split), outcomes

@@ -166,3 +166,6 @@ def test_median_filter_is_scipys(size, shape):
     image = np.random.default_rng(size).normal(size=shape)
     image[0, :2] = np.inf  # no return counts as far away
     assert np.array_equal(median_filter(image, size), ndimage.median_filter(image, size=size))
+    where = np.random.default_rng(size + 1).random(shape) < 0.3  # only these pixels, the rest filled
+    expected = np.where(where, ndimage.median_filter(image, size=size), -1.0)
+    assert np.array_equal(median_filter(image, size, where, fill=-1.0), expected)
