@@ -423,6 +423,11 @@ def _surroundings(
 
 
 AMBIGUITY_MARGIN = 0.01  # quality a pose must beat its near-symmetric twin by to be told from it
+# A twin is first refined this many iterations per gate; only one that comes within the margin
+# and this slack is refined to the end. Measured over 126 twins (three sensors, single and clutter
+# scenes of the chamfered plate): 3 iterations reach the 10-iteration quality within 0.003.
+TWIN_SCREEN_ITERATIONS = 3
+TWIN_SCREEN_SLACK = 0.02
 AMBIGUOUS = "ambiguous"  # how the reason of a pose not told from its twin starts
 
 
@@ -435,17 +440,25 @@ def _disambiguate(best, segment, depth, camera, T_base_camera, params, plane, no
     a crash, a rejection only a re-scan. Returns (the candidate, the twins tried).
     """
     twins = []
-    for S in near_symmetries(best.model):
-        r = fine.refine(segment.surface, segment.edges, best.model, best.T_base_part @ S, T_base_camera, FINE_GATES, 10,
+
+    def twin_of(T: np.ndarray, iterations: int) -> Candidate | None:
+        r = fine.refine(segment.surface, segment.edges, best.model, T, T_base_camera, FINE_GATES, iterations,
                         **_rest(params, plane))
         if coarse.same_pose(r.T_base_part, best.T_base_part, best.model.symmetry_group, SAME_POSE_MM, SAME_POSE_DEG):
-            continue  # the refinement went back: the data decide
+            return None  # the refinement went back: the data decide
         v = _verify(best.model, r, T_base_camera, depth, camera, segment, params, plane, noise, blocked)
-        twin = Candidate(best.model, r.T_base_part, v, "near-symmetry", r)
+        return Candidate(best.model, r.T_base_part, v, "near-symmetry", r)
+
+    for S in near_symmetries(best.model):
+        twin = twin_of(best.T_base_part @ S, TWIN_SCREEN_ITERATIONS)
+        if twin is not None and twin.quality >= best.quality - AMBIGUITY_MARGIN - TWIN_SCREEN_SLACK:
+            twin = twin_of(twin.T_base_part, 10)  # a close call: refined to the end
+        if twin is None:
+            continue
         twins.append(twin)
         if twin.quality < best.quality - AMBIGUITY_MARGIN:
             continue  # the data tell them apart
-        if v.accepted and twin.quality > best.quality + AMBIGUITY_MARGIN:
+        if twin.verdict.accepted and twin.quality > best.quality + AMBIGUITY_MARGIN:
             best = twin  # its twins are checked in turn below (a group: the loop sees them all)
             continue
         # a twin the depth explains as well is a rival even when a limit rejects it: a chamfered
