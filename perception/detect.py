@@ -639,6 +639,8 @@ CLAIM_MARGIN_PX = 2  # an accepted part claims its silhouette grown by the edge 
 MAX_DERIVED_PIECES = 24  # per frame: pieces cut, left over or joined, beyond the clusters
 JOIN_REACH_PX = 24  # a rejected segment tries joining fragments this close in the image
 JOIN_TRIES = 2  # ... the smallest ones first, at most this many
+CARVE_MIN_FITNESS = 0.6  # a rejected pose explaining this share of its segment ...
+CARVE_MIN_INLIERS = 0.6  # ... and seen where it predicts surface: its silhouette carves the segment
 JOIN_MIN_FITNESS = 0.95  # share of a joined segment the accepted part explains: one part, nothing else
 JOIN_MIN_SHARE = 0.6  # ... or the share of each joined fragment it claims (and the rest is matched again)
 
@@ -707,6 +709,7 @@ def _others(labels: np.ndarray, segment: SceneSegment) -> np.ndarray:
 class _Work:
     segment: SceneSegment
     cut_depth: int = 0  # next SPLIT_ERODE_PX index to try when it is rejected
+    carved: bool = False  # a piece carved by a near miss's silhouette is not carved again
 
 
 class _FrameMatcher:
@@ -762,6 +765,10 @@ class _FrameMatcher:
             rest = self._join(segment)
             if rest is not None:
                 return rest
+            if not work.carved:
+                rest = self._carve_by_best(segment, cands)
+                if rest is not None:
+                    return rest
         self.rejected.append((segment, cands, ms))
         return []
 
@@ -829,6 +836,41 @@ class _FrameMatcher:
                 self.timings["claim"] += (time.perf_counter() - t) * 1e3
                 return [_Work(p) for p in self._build(rest, union)]
             self.labels.ravel()[union] = saved  # not one part: the two stay what they were
+        return None
+
+    def _carve_by_best(self, segment: SceneSegment, cands: list[Candidate]) -> list[_Work] | None:
+        """A rejected segment whose best pose explains most of it, but not all: a touching part's
+        pixels the cuts could not separate pull the fit off (in stereo clutter a tipped bracket
+        4.5 mm along, next to a bracket on its side). The pixels inside that pose's silhouette and
+        those outside are matched again as segments of their own. Kept only if a part is accepted
+        in one of them (else the segment is rejected as it was, once); returns None then, or the
+        work of what that part leaves of the segment."""
+        near = [c for c in cands if c.verdict.rendering is not None
+                and c.verdict.scores.get("fitness", 0.0) >= CARVE_MIN_FITNESS
+                and c.verdict.scores.get("inlier_ratio", 0.0) >= CARVE_MIN_INLIERS]
+        if not near:
+            return None
+        best = max(near, key=lambda c: c.quality)
+        # holes filled: what the pose sees through its holes is not a neighbour (a box the size of
+        # a blank, carved by the blank's silhouette, became a blank without its hole outlines)
+        mask = ndimage.binary_fill_holes(_silhouette_mask(best.verdict.rendering, self.claimed.shape, self.reach_px))
+        inside = mask.ravel()[segment.pixels]
+        min_pixels = self.params.min_cluster_points
+        if (~inside).sum() < min_pixels or inside.sum() < min_pixels:
+            return None  # the pose covers the segment (carving would change nothing), or misses it
+        saved = self.labels.ravel()[segment.pixels].copy()
+        # the part inside first; if it is still pulled off, the neighbour outside may be a part
+        # whose claim takes its last pixels from the inside piece
+        for piece, other in ((inside, ~inside), (~inside, inside)):
+            built = self._build([segment.pixels[piece]], segment.pixels)
+            found, _, ms = self._match_segment(built[0]) if built else (None, [], {})
+            if found is not None:
+                self._accept(built[0], found, ms)
+                rest = segment.pixels[other & ~self.claimed.ravel()[segment.pixels]]
+                if len(rest) < min_pixels:
+                    return []
+                return [_Work(b, len(SPLIT_ERODE_PX), carved=True) for b in self._build([rest], segment.pixels)]
+        self.labels.ravel()[segment.pixels] = saved
         return None
 
     def _explains_both(self, best: Candidate, a: SceneSegment, b: SceneSegment) -> bool:

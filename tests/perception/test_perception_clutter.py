@@ -126,3 +126,21 @@ def test_a_fragment_joined_with_a_distractors_segment_is_found_and_the_distracto
     outcomes = dict(zip([t.object_id for t in scene.parts], _outcomes(scene, holder), strict=True))
     assert "accepted_wrong" not in outcomes.values(), outcomes
     assert all(outcomes[t.object_id] == "success" for t in split), outcomes
+
+
+def test_two_parts_no_cut_separates_are_carved_apart_by_the_near_miss_silhouette(holder):
+    """A tipped bracket and a bracket on its side share one segment that no erosion cuts. The
+    tipped bracket's best pose explains most of it but is pulled 4.5 mm along by its neighbour's
+    pixels and rejected. The pixels inside that pose's silhouette and those outside are matched
+    again apart: the bracket on its side is found outside, and nothing is accepted wrong."""
+    scene = pb.make_scene(40, "clutter", holder, "stereo", seed=0)
+    up = {t.object_id: t.T_base_object[2, 2] for t in scene.parts}  # the part's z axis, upwards
+    side = {t.object_id for t in scene.parts if abs(t.T_base_object[2, 1]) > 0.99}  # y up: on its side
+    shared = [Counter({i: n for i, n in _parts_in(s, scene).items() if n > 2000}) for s in _segments(scene, holder)]
+    pairs = [c.most_common() for c in shared if len(c) == 2]
+    pairs = [(a, b) for (a, _), (b, _) in pairs if up[a] < -0.5 and b in side]
+    assert pairs, "precondition: a tipped, upside-down bracket and one on its side share one segment"
+    (_, neighbour), = pairs
+    outcomes = dict(zip([t.object_id for t in scene.parts], _outcomes(scene, holder), strict=True))
+    assert "accepted_wrong" not in outcomes.values(), outcomes
+    assert outcomes[neighbour] == "success", outcomes

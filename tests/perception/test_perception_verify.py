@@ -106,8 +106,11 @@ def test_the_wrong_part_type_is_rejected(models):
 
 @pytest.mark.parametrize(
     "extents",
-    [(70.0, 45.0, 25.0), (80.0, 50.0, 5.0), (60.0, 60.0, 40.0), (100.0, 100.0, 5.0)],
-    ids=["box", "bracket-sized plate", "cube", "blank without holes"],
+    [(70.0, 45.0, 25.0), (80.0, 50.0, 5.0), (60.0, 60.0, 40.0), (100.0, 100.0, 5.0), (125.0, 100.0, 5.0),
+     (100.0, 60.0, 45.0)],
+    # the last two are larger than a part it resembles, so a pose's silhouette would carve it
+    ids=["box", "bracket-sized plate", "cube", "blank without holes", "longer than a blank",
+         "bracket-sized block"],
 )
 def test_a_distractor_box_is_not_accepted_as_a_part(models, extents):
     T = pose(rotation_about((0, 0, 1), 0.4), (455.0, 5.0, extents[2] / 2))
