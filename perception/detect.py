@@ -719,7 +719,8 @@ class _FrameMatcher:
     its base (the wall between hides the belt). So, per segment, best first:
     - accepted: the part claims its silhouette; what of the segment it leaves is matched again;
     - rejected: it is cut in the image at ever deeper erosions, and the pieces are matched; a
-      segment that does not cut is tried joined with a nearby fragment;
+      segment that does not cut is tried joined with a nearby fragment, then carved by the
+      silhouette of its best pose if that pose explains most of it;
     - mostly claimed by an accepted part: a fragment of it, dropped.
     """
 
