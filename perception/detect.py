@@ -752,11 +752,7 @@ class _FrameMatcher:
         segment = work.segment
         best, cands, ms = self._match_segment(segment)
         if best is not None:
-            t = time.perf_counter()
-            self._accept(segment, best, ms)
-            rest = _unclaimed_pieces(segment.pixels, self.claimed, self.params.min_cluster_points)
-            self.timings["claim"] += (time.perf_counter() - t) * 1e3
-            return [_Work(p) for p in self._build(rest, segment.pixels)]
+            return self._accept_rest(segment, best, ms, segment.pixels)
         if "oversize_mm" not in ms:
             pieces, next_depth = _cut_pieces(segment.pixels, self.depth.shape, self.params.min_cluster_points,
                                              work.cut_depth)
@@ -786,6 +782,14 @@ class _FrameMatcher:
     def _accept(self, segment: SceneSegment, best: Candidate, ms: dict) -> None:
         self.claimed |= _silhouette_mask(best.verdict.rendering, self.claimed.shape, self.reach_px)
         self.accepted.append((segment, best, ms))
+
+    def _accept_rest(self, segment: SceneSegment, best: Candidate, ms: dict, pixels: np.ndarray) -> list[_Work]:
+        """Accept the part, and the work of the pieces of `pixels` it leaves unclaimed."""
+        t = time.perf_counter()
+        self._accept(segment, best, ms)
+        rest = _unclaimed_pieces(pixels, self.claimed, self.params.min_cluster_points)
+        self.timings["claim"] += (time.perf_counter() - t) * 1e3
+        return [_Work(p) for p in self._build(rest, pixels)]
 
     def _build(self, pieces: list[np.ndarray], whole: np.ndarray) -> list[SceneSegment]:
         """Segments for pieces of `whole` (the rest of it is where their outline cannot show)."""
@@ -831,11 +835,7 @@ class _FrameMatcher:
             best, _, ms = self._match_segment(built[0])
             if best is not None and (best.verdict.scores["fitness"] >= JOIN_MIN_FITNESS
                                      or self._explains_both(best, segment, other)):
-                t = time.perf_counter()
-                self._accept(built[0], best, ms)
-                rest = _unclaimed_pieces(union, self.claimed, self.params.min_cluster_points)
-                self.timings["claim"] += (time.perf_counter() - t) * 1e3
-                return [_Work(p) for p in self._build(rest, union)]
+                return self._accept_rest(built[0], best, ms, union)
             self.labels.ravel()[union] = saved  # not one part: the two stay what they were
         return None
 

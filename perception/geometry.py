@@ -24,14 +24,17 @@ def one_per_voxel(points: np.ndarray, voxel: float) -> np.ndarray:
     surface they were sampled from."""
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64)
-    keys = np.floor(points / voxel).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    # one integer per voxel: np.unique on rows (axis=0) sorts structured views and took ~9 ms a
-    # part; on integers it finds the same first point of every voxel
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    _, idx = np.unique(flat, return_index=True)
+    # np.unique on rows (axis=0) sorts structured views and took ~9 ms a part; on one integer per
+    # voxel it finds the same first point of every voxel
+    _, idx = np.unique(voxel_ids(np.floor(points / voxel).astype(np.int64)), return_index=True)
     return np.sort(idx)
+
+
+def voxel_ids(keys: np.ndarray) -> np.ndarray:
+    """(N, 3) integer voxel keys -> one integer per voxel (equal keys, equal integers)."""
+    keys = keys - keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    return (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
 
 
 def invert(T: np.ndarray) -> np.ndarray:

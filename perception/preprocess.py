@@ -18,7 +18,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from perception.geometry import project, transform_points
+from perception.geometry import project, transform_points, voxel_ids
 from perception.types import Camera, EdgeObservations, Plane
 
 log = logging.getLogger(__name__)
@@ -68,8 +68,7 @@ def dense_returns(
     share = ndimage.uniform_filter(mask.astype(np.float32), window_px, mode="constant")
     core = mask & (share >= min_share)
     if regrow_px > 0:
-        # a (2r+1)-square maximum is r 3x3 dilations, in one separable pass (2-3x faster)
-        core = mask & ndimage.maximum_filter(core, size=2 * regrow_px + 1, mode="constant", cval=False)
+        core = mask & grown(core, regrow_px)
     keep = np.zeros(len(pixels), dtype=bool)
     keep[valid] = core.ravel()[pixels[valid]]
     return keep
@@ -84,9 +83,7 @@ def voxel_grid(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndar
     if len(points) == 0:
         return points.reshape(0, 3), np.zeros(0, dtype=np.int64)
     keys = np.floor((points - points.min(axis=0)) / voxel_mm).astype(np.int64)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    _, inverse, counts = np.unique(voxel_ids(keys), return_inverse=True, return_counts=True)
     centroids = np.stack([np.bincount(inverse, points[:, k]) for k in range(3)], axis=1)
     return centroids / counts[:, None], inverse
 
@@ -207,12 +204,8 @@ def cluster(
     # one cell: time of flight had ~20 neighbour pairs per point, and this took half the time.
     # Measured against linking every point (58 frames, three sensors): the same clusters in 48, in
     # the others 1-3 fringe voxels of thousands fewer.
-    cell = distance_mm / CLUSTER_CELLS_PER_LINK
-    keys = np.floor(coords / cell).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    _, node_of, size = np.unique((keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2],
-                                 return_inverse=True, return_counts=True)
+    keys = np.floor(coords / (distance_mm / CLUSTER_CELLS_PER_LINK)).astype(np.int64)
+    _, node_of, size = np.unique(voxel_ids(keys), return_inverse=True, return_counts=True)
     nodes = np.stack([np.bincount(node_of, coords[:, k]) for k in range(3)], axis=1) / size[:, None]
     pairs = cKDTree(nodes).query_pairs(distance_mm, output_type="ndarray")
     n = len(nodes)
@@ -342,7 +335,7 @@ def segment_image(
     hm = np.where(near & np.isfinite(height), height, 0.0)
     size = max(3, smooth_px)
     # (beyond half a window from `near` every window is all zeros: the median there is 0)
-    smoothed = median_filter(hm, size, _grown(near, size // 2), fill=0.0)
+    smoothed = median_filter(hm, size, grown(near, size // 2), fill=0.0)
     top = ndimage.maximum_filter(smoothed, size=2 * pad - 1)
     # a noisy sensor (smooth_px > 0): pixels are classified by their neighbourhood's median
     # height, or the outline frays by the noise and the maximum biases the top (and so the
@@ -361,7 +354,7 @@ def segment_image(
         # the steps are judged on the median depth too (no return counts as far away)
         # (only next to the foreground, inside `near`, is D read: the pairs p, q across the
         # outline, the returns inward of it, the core's neighbours)
-        D = median_filter(np.where(np.isfinite(D), D, np.inf), smooth_px, _grown(near, 1))
+        D = median_filter(np.where(np.isfinite(D), D, np.inf), smooth_px, grown(near, 1))
         D[~np.isfinite(D)] = np.nan
     Dpad = np.pad(D, reach, constant_values=np.nan)
     for du, dv in ((1, 0), (-1, 0), (0, 1), (0, -1)):
@@ -411,8 +404,9 @@ def segment_image(
     return SegmentImage(fg_flat, core_flat, edges, int(mixed.sum()), int(boundary.sum()))
 
 
-def _grown(mask: np.ndarray, r: int) -> np.ndarray:
-    """The mask grown by r pixels in every direction, diagonals too (a (2r+1)-square window)."""
+def grown(mask: np.ndarray, r: int) -> np.ndarray:
+    """The mask grown by r pixels in every direction, diagonals too: r dilations by a 3 x 3 square,
+    as one separable (2r+1)-square maximum (2-3x faster)."""
     return ndimage.maximum_filter(mask, size=2 * r + 1, mode="constant", cval=False)
 
 

@@ -26,12 +26,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from perception.fine import outline_sides, silhouette_edges
 from perception.geometry import invert, project, transform_points
 from perception.models import mesh_scene, nearest_rest_facet
+from perception.preprocess import grown
 from perception.types import Camera, EdgeObservations, ModelSpec, PartModel, Plane
 
 MIN_VISIBLE_PIXELS = 100
@@ -175,8 +175,8 @@ def compare_depth(
         if blocked is not None:
             others[window] = blocked[iv0:iv1, iu0:iu1]
     if edge_band_px > 1 and plane_camera is not None and step.any():
-        square = np.ones((3, 3), dtype=bool)  # diagonal neighbours are as close to an edge
-        band = ndimage.binary_dilation(step, square, iterations=edge_band_px - 1) & ~step
+        # (grown: diagonal neighbours are as close to an edge)
+        band = grown(step, edge_band_px - 1) & ~step
         vv, uu = np.mgrid[rendering.v0 : rendering.v0 + h, rendering.u0 : rendering.u0 + w]
         n = plane_camera.normal
         dot = n[0] * (uu - camera.cx) / camera.fx + n[1] * (vv - camera.cy) / camera.fy + n[2]
@@ -186,7 +186,7 @@ def compare_depth(
         # the first ring goes whatever was seen there: such a sensor's edges wander by a pixel
         # (a thin flange seen end-on had 9 % of its pixels there); the outline checks, not this
         # one, judge sub-millimetre shifts
-        ring = ndimage.binary_dilation(step, square) & ~step
+        ring = grown(step, 1) & ~step
         step |= ring | (band & above_belt)
     core = hit & inside & ~step & (rendering.cos_incidence > GRAZING_COS)
     seen = core & np.isfinite(observed)
@@ -211,7 +211,7 @@ def compare_depth(
     # the operator's support (4 px) must not reach a rendered depth step: across one the box mixes
     # two surfaces, and the observed side of it also the sensor's mixed pixels
     reach = NORMAL_BOX_PX // 2 + NORMAL_STEP_PX
-    clear = ~ndimage.binary_dilation(step, np.ones((3, 3), dtype=bool), iterations=reach)
+    clear = ~grown(step, reach)
     sampled = np.zeros_like(clear)
     sampled[::NORMAL_SAMPLE_PX, ::NORMAL_SAMPLE_PX] = True  # neighbours share most of their support
     angles = normal_differences(

@@ -32,15 +32,16 @@ closest-point distance. ``ms_per_part`` is a frame's wall time divided by its gr
 JSON report (``cell bench perception --json``), top level: ``profile``, ``scenes`` (all scenes),
 ``single_scenes``, ``clutter_scenes``, ``seed``, ``models``, ``model_prep_ms`` (once, not in the
 per-part times), ``wall_s``, ``criteria``, ``speedup_vs_baseline`` (baseline median ms per part /
-cellctl's), ``failures`` (up to 200 records per method: method, scene kind and index, part, outcome, errors,
-the pipeline's rejection reasons), and ``methods``: per method (``cellctl``, ``baseline``)
-``parts``, ``success_rate``, ``accepted_wrong_rate``, ``rejected_rate``, ``false_positives``,
-``distractors_accepted``, ``rejected_truth_unsupported_rate`` (cellctl: the share of parts that
-were rejected and whose true pose fails verification too), ``rejected_truth_ambiguous_rate``
-(cellctl: rejected parts whose true pose verifies, but so does a near-symmetric twin of it; the
-rest of ``rejected_rate`` are parts the data support and the pipeline missed), ``t_err_mm`` / ``r_err_deg`` / ``add_mm`` / ``adds_mm`` as
-{median, p95, max}, ``ms_per_part`` / ``ms_per_frame`` as {median, p95}, ``stages_ms`` (per stage,
-per frame, {median, p95}), ``by_kind`` (single / clutter: the same rates and errors),
+cellctl's), ``failures`` (up to 200 records per method: method, scene kind and index, part,
+outcome, errors, the pipeline's rejection reasons), and ``methods``: per method (``cellctl``,
+``baseline``) ``parts``, ``success_rate``, ``accepted_wrong_rate``, ``rejected_rate``,
+``false_positives``, ``distractors_accepted``, ``rejected_truth_unsupported_rate`` (cellctl: the
+share of parts that were rejected and whose true pose fails verification too),
+``rejected_truth_ambiguous_rate`` (cellctl: rejected parts whose true pose verifies, but so does
+a near-symmetric twin of it; the rest of ``rejected_rate`` are parts the data support and the
+pipeline missed), ``t_err_mm`` / ``r_err_deg`` / ``add_mm`` / ``adds_mm`` as {median, p95, max},
+``ms_per_part`` / ``ms_per_frame`` as {median, p95}, ``stages_ms`` (per stage, per frame,
+{median, p95}), ``by_kind`` (single / clutter: the same rates and errors),
 ``by_part`` (per part type), ``rejection_reasons`` (cellctl: per criterion, how many
 rejections of parts it failed; the most frequent ten).
 """
@@ -490,7 +491,7 @@ def _summary(rows: list[dict]) -> dict:
         # rejected parts whose true pose fails verification too: the data do not support them;
         # or passes, but a near-symmetric twin of it too: the data cannot tell them apart
         out["rejected_truth_unsupported_rate"] = sum(r["truth_unsupported"] for r in rows) / n
-        out["rejected_truth_ambiguous_rate"] = sum(r.get("truth_ambiguous", 0) for r in rows) / n
+        out["rejected_truth_ambiguous_rate"] = sum(r["truth_ambiguous"] for r in rows) / n
     return out
 
 
@@ -533,7 +534,7 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
     models = _Models(config.specs, config.cache_dir)
     model_ms = (time.perf_counter() - t_models) * 1e3
     rows: dict[str, list[dict]] = {m: [] for m in METHODS}
-    failures: dict[str, list[dict]] = {"cellctl": [], "baseline": []}
+    failures: dict[str, list[dict]] = {m: [] for m in METHODS}
     plan = [("single", i) for i in range(config.scenes)] + [("clutter", i) for i in range(config.clutter_scenes)]
     t_run = time.perf_counter()
     for kind, i in plan:
