@@ -25,7 +25,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError
 
-from perception import carve, coarse, fine, preprocess, verify
+from perception import carve, coarse, fine, preprocess, smear, verify
 from perception.geometry import canonical_pose, invert, transform_points
 from perception.models import near_symmetries
 from perception.types import (
@@ -766,8 +766,33 @@ class _FrameMatcher:
                 rest = self._carve_by_best(segment, cands)
                 if rest is not None:
                     return rest
+            smeared = self._match_smeared(segment, cands)
+            if smeared is not None:
+                cands = [*cands, smeared]
+                if smeared.verdict.accepted:
+                    return self._accept_rest(segment, smeared, ms, segment.pixels)
         self.rejected.append((segment, cands, ms))
         return []
+
+    def _match_smeared(self, segment: SceneSegment, cands: list[Candidate]) -> Candidate | None:
+        """On a sensor that smears tall steps, a segment rejected by the normal path is fitted and
+        judged by predicting the smear (perception.smear), from its best poses. Not when the
+        normal path found a near-symmetric twin that explains it as well: the smear makes the
+        feature that tells them apart harder to see, not easier."""
+        noise = self.seg.noise
+        if not cands or not smear.applies(noise.edge_band_px, noise.depth_mm > NOISY_SENSOR_MM):
+            return None
+        if any(c.verdict.reason.startswith(AMBIGUOUS) for c in cands):
+            return None
+        t = time.perf_counter()
+        ranked = sorted(cands, key=lambda c: -c.quality)
+        out = smear.match([(c.model, c.T_base_part) for c in ranked], self.depth, self.camera, self.T_base_camera,
+                          self.seg.plane, noise.depth_mm, noise.edge_band_px, _others(self.labels, segment),
+                          segment.pixels)
+        self.timings["smear"] = self.timings.get("smear", 0.0) + (time.perf_counter() - t) * 1e3
+        if out is None:
+            return None
+        return Candidate(out.model, out.T_base_part, out.verdict, smear.SOURCE)
 
     def _match_segment(self, segment: SceneSegment):
         best, cands, ms = match_segment(
@@ -904,7 +929,7 @@ def detect(
                         models)
     timings = {k: 0.0 for k in ("crop", "plane", "voxel", "outliers", "cluster", "segment", "noise")}
     timings.update(seg.timings_ms)
-    for k in ("features", "coarse", "fine", "verify", "disambiguate", "claim"):
+    for k in ("features", "coarse", "fine", "verify", "disambiguate", "claim", "smear"):
         timings[k] = 0.0
     matcher = _FrameMatcher(seg, depth, camera, T_base_camera, models, params, timings)
     matcher.run()
@@ -938,6 +963,12 @@ def verify_known_pose(
     blocked = _others(_foreground_labels(seg.segments, depth.shape), segment)
     depth = np.asarray(depth, dtype=np.float64)
     verdict = _verify(model, T_base_part, T_base_camera, depth, camera, segment, params, seg.plane, seg.noise, blocked)
+    noise = seg.noise
+    if not verdict.accepted and smear.applies(noise.edge_band_px, noise.depth_mm > NOISY_SENSOR_MM):
+        # as detection does after the normal path: judged through the sensor's smear
+        smeared = smear.known_pose(model, T_base_part, depth, camera, T_base_camera, seg.plane, noise.depth_mm,
+                                   noise.edge_band_px, blocked, segment.pixels)
+        return verdict if smeared is None else smeared
     if not verdict.accepted or not near_symmetries(model):
         return verdict
     truth = Candidate(model, T_base_part, verdict, "truth")

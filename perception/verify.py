@@ -81,20 +81,30 @@ class Limits:
     normal_limit_deg: float = 10.0  # a seen normal agrees within this
 
 
-def render_model(model: PartModel, T_camera_part: np.ndarray, camera: Camera, margin_px: int = 2) -> Rendering:
-    """Raycast the mesh at T_camera_part through the camera's pixels covering its projection.
+def render_model(
+    model: PartModel,
+    T_camera_part: np.ndarray,
+    camera: Camera,
+    margin_px: int = 2,
+    window: tuple[int, int, int, int] | None = None,
+) -> Rendering:
+    """Raycast the mesh at T_camera_part through the camera's pixels covering its projection, or
+    through those of a given window (u0, v0, u1, v1), end exclusive.
 
     The window is not clipped to the image, so hits outside it measure truncation.
     """
-    lo, hi = model.vertices.min(axis=0), model.vertices.max(axis=0)
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    cc = transform_points(T_camera_part, corners)
-    if np.any(cc[:, 2] <= 1.0):
-        return Rendering(0, 0, np.full((0, 0), np.inf), np.zeros((0, 0)))
-    uv = project(cc, camera)
-    limit = np.array([2 * camera.width, 2 * camera.height])
-    u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int) - margin_px, -limit)
-    u1, v1 = np.minimum(np.ceil(uv.max(axis=0)).astype(int) + margin_px + 1, limit + [camera.width, camera.height])
+    if window is not None:
+        u0, v0, u1, v1 = window
+    else:
+        lo, hi = model.vertices.min(axis=0), model.vertices.max(axis=0)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        cc = transform_points(T_camera_part, corners)
+        if np.any(cc[:, 2] <= 1.0):
+            return Rendering(0, 0, np.full((0, 0), np.inf), np.zeros((0, 0)))
+        uv = project(cc, camera)
+        limit = np.array([2 * camera.width, 2 * camera.height])
+        u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int) - margin_px, -limit)
+        u1, v1 = np.minimum(np.ceil(uv.max(axis=0)).astype(int) + margin_px + 1, limit + [camera.width, camera.height])
     if u1 <= u0 or v1 <= v0:  # a wild hypothesis projecting far outside the image
         return Rendering(0, 0, np.full((0, 0), np.inf), np.zeros((0, 0)))
     vv, uu = np.mgrid[v0:v1, u0:u1]

@@ -156,12 +156,18 @@ def test_the_truth_check_tells_a_missed_part_from_one_the_data_do_not_support(mo
     params = pb.DETECT_PARAMS
     plain = pb.make_scene(0, "single", holder, "structured_light", 0)
     assert pb._truth_check(plain, pb.score_scene(plain, [], holder), holder, params) == (0, 0)
-    # time of flight, a bracket standing on an edge of its base: the camera sees the narrow edges
-    # of its plates, and 2 mm of edge smear turns nearly every pixel of them into a mixed one
+    # time of flight, a bracket on its side: the camera sees the narrow edges of its plates, and
+    # 2 mm of edge smear turns every pixel of them into a mixed one. The normal verification fails
+    # its true pose, the smeared prediction passes it (perception.smear): a miss, if rejected
     thin = pb.make_scene(21, "single", holder, "tof", 0)
     (truth,) = thin.parts
-    assert truth.name == BRACKET.name and abs(truth.T_base_object[2, 1]) > 0.99, "precondition: standing on edge"
-    assert pb._truth_check(thin, pb.score_scene(thin, [], holder), holder, params) == (1, 0)
+    assert truth.name == BRACKET.name and abs(truth.T_base_object[2, 1]) > 0.99, "precondition: on its side"
+    assert pb._truth_check(thin, pb.score_scene(thin, [], holder), holder, params) == (0, 0)
+    # a 4 mm plate under 1.5 mm of noise, the belt cut 1.5 mm up: its outline is not in the data
+    plate = model_spec(load_recipe(REPO / "configs" / "parts" / "extra" / "chamfered_plate_80x60x4.yaml"))
+    low = pb._Models((plate,), model_cache)
+    unseen = pb.make_scene(0, "single", low, "tof", 0)
+    assert pb._truth_check(unseen, pb.score_scene(unseen, [], low), low, params) == (1, 0)
 
 
 def test_the_truth_check_tells_a_part_whose_twin_verifies_as_well(model_cache):

@@ -1,0 +1,442 @@
+"""Render and compare through the sensor's smear, for parts whose seen faces are all edges.
+
+A time-of-flight pixel near a depth step returns a blend of the surfaces in its footprint. Where a
+part shows the camera only narrow faces high above the belt (a bracket lying on its side: two
+5-6 mm strips 50 mm up) the blend is the whole observation: at 2 mm of smear the middle of a 9 px
+strip keeps ~78 % of its height, no pixel of it is a clean surface return, and the surface fit
+and verify.compare_depth (which leave out the pixels next to a rendered step) have nothing left to
+judge by. Such a segment is rejected by the normal path even at its true pose.
+
+Here the observation is predicted instead: the model rendered over the belt at the pose, blurred
+by a Gaussian of the sensor's smear width, is compared with every return in a window around the
+part. Measured on time-of-flight brackets on their side, the true pose explains 96 % of the
+returns above the belt; 0.5 mm or 1 deg off, 78-93 %, and the blur width is sharp too (its true
+value is the best; 20 % off costs 5 points). So the pose (across the belt and about its normal;
+height and tilt come from the face it lies on) and the blur width are fitted by Gauss-Newton on a
+robust cost, from the normal path's best poses, and accepted only if the prediction explains the
+window and no other pose (another start, a near-symmetric twin) explains it about as well.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from perception.coarse import same_pose
+from perception.geometry import invert, transform_points
+from perception.models import near_symmetries, nearest_rest_facet, rest_facet_normals
+from perception.preprocess import grown
+from perception.types import Camera, PartModel, Plane
+from perception.verify import Verdict, render_model
+
+# The smear's 20-80 % rise spans 1.683 sigma of a Gaussian (2 x 0.8416): the edge band measured
+# at tall steps (preprocess.estimate_edge_band_px, one pixel plus that rise) gives the first sigma.
+RISE_SIGMAS = 1.683
+MIN_SIGMA_PX, SIGMA_RANGE = 1.0, 2.5  # the fitted blur stays within [1 px, 2.5 x the first guess]
+MIN_BAND_PX = 3  # a frame whose mixed pixels reach less far is judged by verify alone
+# Only a part that shows the camera surface well above the depth tolerance is judged here: a plate
+# 4-5 mm high is within 3 sigma (4.5 mm) of the belt, so its prediction is an inlier wherever it
+# is put. Rendered model pixels at least TALL_MM above the belt, at least (a bracket standing on
+# its flange shows ~800 on the top edge of its base, 80 mm up):
+TALL_MM, MIN_TALL_PIXELS = 15.0, 300
+BLUR_REACH_SIGMAS = 2.5  # another segment's smear reaches this far (the blur is cut at 2 sigma)
+WINDOW_MARGIN_SIGMAS = 3.0  # the window reaches this far past the model (the blur's tail) ...
+WINDOW_MARGIN_PX = 8  # ... and this much more (room for the pose to move)
+STARTS = 3  # distinct poses from the normal path refined here, best first
+ITERATIONS = 10
+STEP_PX = 0.1  # the blur width's numerical derivative step
+CONVERGED = np.array([0.01, 0.01, 0.01, 0.01])  # mm, mm, deg, px: a step this small ends the fit
+CAUCHY_SIGMAS = 3.0  # robust scale: flying pixels (1 % of returns) and dropouts weigh little
+MAX_SHIFT_MM = 8.0  # a pose that wanders farther than this from its start is not the start's part
+# Acceptance. At the true pose (brackets on their side, 1.5 mm noise): 0.957-0.968 of the returns
+# above the belt within 3 sigma, 0.4-0.5 % seen through the model; 0.5 mm off: 0.78-0.88.
+MIN_INLIER_RATIO = 0.90
+MAX_SEE_THROUGH = 0.02
+MAX_RMSE_SIGMAS = 1.5  # inlier rmse over the depth noise (true poses: 1.16-1.23)
+MIN_COMPARED_PIXELS = 300
+MAX_TRUNCATION = 0.02  # share of the model outside the image (as verify.Limits)
+AMBIGUITY_MARGIN = 0.02  # inlier ratio another pose must come within to make the pose ambiguous
+SOURCE = "smeared"
+
+
+def applies(edge_band_px: int, noisy: bool) -> bool:
+    """Does the frame's sensor smear tall steps enough for a segment to need this path?"""
+    return noisy and edge_band_px >= MIN_BAND_PX
+
+
+def first_sigma_px(edge_band_px: int) -> float:
+    return max(MIN_SIGMA_PX, (edge_band_px - 1) / RISE_SIGMAS)
+
+
+@dataclass(frozen=True)
+class Window:
+    """A fixed image window: everything the prediction of one segment is compared over."""
+
+    u0: int
+    v0: int
+    u1: int
+    v1: int
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.v1 - self.v0, self.u1 - self.u0
+
+
+@dataclass(frozen=True, eq=False)
+class SmearFit:
+    T_base_part: np.ndarray
+    sigma_px: float
+    scores: dict[str, float]
+    cost: float
+    window: Window
+    explained: np.ndarray  # (window) bool: returns the prediction explains within tolerance
+
+
+class _Scene:
+    """The observation in one window, the belt behind it, and how a pose is moved on the belt."""
+
+    def __init__(self, depth, camera, T_base_camera, plane, window, blocked, noise_mm, blocked_reach_px):
+        self.camera, self.T_base_camera, self.plane, self.window = camera, T_base_camera, plane, window
+        self.T_camera_base = invert(T_base_camera)
+        sl = (slice(window.v0, window.v1), slice(window.u0, window.u1))
+        self.observed = np.asarray(depth[sl], dtype=np.float64)
+        vv, uu = np.mgrid[window.v0 : window.v1, window.u0 : window.u1]
+        n = T_base_camera[:3, :3].T @ plane.normal
+        d = plane.d + float(plane.normal @ T_base_camera[:3, 3])
+        dot = n[0] * (uu - camera.cx) / camera.fx + n[1] * (vv - camera.cy) / camera.fy + n[2]
+        with np.errstate(divide="ignore"):
+            self.belt = np.where(dot < 0, -d / dot, np.inf)  # depth of the belt per pixel
+        # another segment's pixels are not this part's to predict, nor those its smear reaches
+        self.compared = np.isfinite(self.observed) & np.isfinite(self.belt)
+        if blocked is not None and blocked[sl].any():
+            self.compared &= ~grown(blocked[sl], blocked_reach_px)
+        self.noise_mm = noise_mm
+        # in-plane axes of the belt, for moving a pose across it
+        up = plane.normal / np.linalg.norm(plane.normal)
+        e1 = np.cross(up, [0.0, 1.0, 0.0] if abs(up[0]) > 0.9 else [1.0, 0.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        self.axes = (e1, np.cross(up, e1), up)
+
+    def moved(self, T0: np.ndarray, centre: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """T0 shifted by (p[0], p[1]) mm across the belt and turned p[2] deg about its normal
+        through `centre` (base frame)."""
+        e1, e2, up = self.axes
+        a = np.radians(p[2])
+        K = np.array([[0, -up[2], up[1]], [up[2], 0, -up[0]], [-up[1], up[0], 0]])
+        R = np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+        T = T0.copy()
+        T[:3, :3] = R @ T0[:3, :3]
+        T[:3, 3] = R @ (T0[:3, 3] - centre) + centre + p[0] * e1 + p[1] * e2
+        return T
+
+    def unblurred(self, model: PartModel, T_base_part: np.ndarray) -> np.ndarray:
+        """The depth the camera would see without smear: the model over the belt (rendered only
+        where the model projects, the rays elsewhere miss it)."""
+        w = self.window
+        r = render_model(model, self.T_camera_base @ T_base_part, self.camera)
+        sharp = self.belt.copy()
+        if not r.depth.size:
+            return sharp
+        h, wd = r.depth.shape
+        a0, b0 = max(r.v0, w.v0), max(r.u0, w.u0)
+        a1, b1 = min(r.v0 + h, w.v1), min(r.u0 + wd, w.u1)
+        if a1 > a0 and b1 > b0:
+            sl = (slice(a0 - w.v0, a1 - w.v0), slice(b0 - w.u0, b1 - w.u0))
+            sharp[sl] = np.fmin(r.depth[a0 - r.v0 : a1 - r.v0, b0 - r.u0 : b1 - r.u0], sharp[sl])
+        return sharp
+
+    def image_motion(self, predicted: np.ndarray, centre: np.ndarray) -> np.ndarray:
+        """(3, H, W, 2): how the surface seen at each window pixel moves in the image (px) per mm
+        of shift along each belt axis and per degree of turn about the belt normal through
+        `centre`. For the Gauss-Newton Jacobian only (the cost itself is rendered exactly)."""
+        w, cam = self.window, self.camera
+        vv, uu = np.mgrid[w.v0 : w.v1, w.u0 : w.u1]
+        z = np.where(np.isfinite(predicted), predicted, 1.0)
+        x = (uu - cam.cx) / cam.fx * z
+        y = (vv - cam.cy) / cam.fy * z
+        X_cam = np.stack([x, y, z], axis=-1)
+        R_cb = self.T_camera_base[:3, :3]
+        e1, e2, up = self.axes
+        X_base = X_cam @ self.T_base_camera[:3, :3].T + self.T_base_camera[:3, 3]
+        turn = np.cross(up, X_base - centre) * np.radians(1.0)
+        motions = [np.broadcast_to(R_cb @ e1, X_cam.shape), np.broadcast_to(R_cb @ e2, X_cam.shape), turn @ R_cb.T]
+        out = np.empty((3, *z.shape, 2))
+        for k, dX in enumerate(motions):
+            out[k, ..., 0] = cam.fx * (dX[..., 0] * z - x * dX[..., 2]) / z**2
+            out[k, ..., 1] = cam.fy * (dX[..., 1] * z - y * dX[..., 2]) / z**2
+        return out
+
+    @staticmethod
+    def blurred(sharp: np.ndarray, sigma_px: float) -> np.ndarray:
+        return ndimage.gaussian_filter(sharp, sigma_px, mode="nearest", truncate=2.0)
+
+
+def _snapped(model: PartModel, T: np.ndarray, plane: Plane) -> np.ndarray:
+    """The pose turned onto the rest face nearest to how it lies, and set down on the belt."""
+    up = plane.normal / np.linalg.norm(plane.normal)
+    facet, _ = nearest_rest_facet(model, -(T[:3, :3].T @ up))
+    a = T[:3, :3] @ rest_facet_normals(model)[facet]
+    b = -up
+    v, c = np.cross(a, b), float(np.clip(a @ b, -1.0, 1.0))
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    R = np.eye(3) + K + K @ K / (1.0 + c) if c > -1.0 + 1e-9 else np.eye(3)
+    centre = transform_points(T, model.points.mean(axis=0)[None])[0]
+    out = T.copy()
+    out[:3, :3] = R @ T[:3, :3]
+    out[:3, 3] = R @ (T[:3, 3] - centre) + centre
+    lowest = float(plane.signed_distance(transform_points(out, model.vertices)).min())
+    out[:3, 3] -= lowest * up
+    return out
+
+
+def tall_pixels(model: PartModel, T_base_part: np.ndarray, scene: _Scene) -> int:
+    """How many of the model's rendered pixels lie at least TALL_MM above the belt (along the ray)."""
+    return int(((scene.belt - scene.unblurred(model, T_base_part)) > TALL_MM).sum())
+
+
+def _cauchy_weights(r: np.ndarray, scale: float) -> np.ndarray:
+    return 1.0 / (1.0 + (r / scale) ** 2)
+
+
+def _cost(r: np.ndarray, scale: float) -> float:
+    return float(np.sum(np.log1p((r / scale) ** 2)))
+
+
+def fit(model: PartModel, T_start: np.ndarray, scene: _Scene, sigma0_px: float, pose_fixed: bool = False) -> SmearFit:
+    """Gauss-Newton (Cauchy-weighted, Levenberg damped) on (shift, turn, blur width). The pose's
+    derivatives come from the prediction's image gradient and the motion of what each pixel sees
+    (one rendering per step, not one per parameter); the blur width's by blurring again.
+    pose_fixed: the pose is kept as given (a known pose, judged), only the blur width is fitted."""
+    T0 = T_start if pose_fixed else _snapped(model, T_start, scene.plane)
+    centre = transform_points(T0, model.points.mean(axis=0)[None])[0]
+    lo, hi = MIN_SIGMA_PX, SIGMA_RANGE * sigma0_px
+    p = np.array([0.0, 0.0, 0.0, sigma0_px])
+    scale = CAUCHY_SIGMAS * scene.noise_mm
+    sharp = scene.unblurred(model, T0)
+    predicted = scene.blurred(sharp, p[3])
+    r = (scene.observed - predicted)[scene.compared]
+    cost = _cost(r, scale)
+    damping = 1e-3
+    for _ in range(ITERATIONS):
+        J = np.empty((len(r), 4))
+        gv, gu = np.gradient(predicted)
+        e1, e2, _ = scene.axes
+        motion = scene.image_motion(predicted, centre + p[0] * e1 + p[1] * e2)
+        for k in range(3):
+            J[:, k] = (gu * motion[k, ..., 0] + gv * motion[k, ..., 1])[scene.compared]  # r = O - P(u - motion)
+        if pose_fixed:
+            J[:, :3] = 0.0
+        J[:, 3] = -(scene.blurred(sharp, p[3] + STEP_PX) - predicted)[scene.compared] / STEP_PX
+        w = _cauchy_weights(r, scale)
+        H = J.T @ (J * w[:, None])
+        g = -J.T @ (w * r)
+        improved = False
+        for _ in range(4):
+            delta = np.linalg.solve(H + damping * np.diag(np.diag(H) + 1e-9), g)
+            q = p + delta
+            q[3] = np.clip(q[3], lo, hi)
+            sharp_q = scene.unblurred(model, scene.moved(T0, centre, q))
+            predicted_q = scene.blurred(sharp_q, q[3])
+            r_q = (scene.observed - predicted_q)[scene.compared]
+            cost_q = _cost(r_q, scale)
+            if cost_q < cost:
+                p, sharp, predicted, r, cost, improved = q, sharp_q, predicted_q, r_q, cost_q, True
+                damping = max(damping / 10.0, 1e-6)
+                break
+            damping *= 10.0
+        if not improved or np.all(np.abs(delta) < CONVERGED):
+            break
+    T = scene.moved(T0, centre, p)
+    scores = _scores(scene, sharp, predicted, p[3])
+    scores["smear_shift_mm"] = float(np.hypot(p[0], p[1]))
+    with np.errstate(invalid="ignore"):
+        explained = np.abs(scene.observed - predicted) <= CAUCHY_SIGMAS * scene.noise_mm
+    return SmearFit(T, float(p[3]), scores, cost, scene.window, explained)
+
+
+def _scores(scene: _Scene, sharp: np.ndarray, predicted: np.ndarray, sigma_px: float) -> dict[str, float]:
+    """Agreement over the returns above the belt, in the prediction or observed. The fit leaves
+    out what another segment's smear reaches; the judgement does so only where the model claims
+    no material: a pose whose body lay on a neighbour's pixels would go unchecked there (a
+    bracket's base strip, its flange a segment of its own, fitted turned by a half turn)."""
+    tol = CAUCHY_SIGMAS * scene.noise_mm
+    with np.errstate(invalid="ignore"):
+        above = ((scene.belt - predicted) > tol) | ((scene.belt - scene.observed) > tol)
+    on_model = sharp < scene.belt - 1e-6
+    judged = above & (scene.compared | (on_model & np.isfinite(scene.observed)))
+    r = (scene.observed - predicted)[judged]
+    inl = np.abs(r) <= tol
+    n = len(r)
+    return {
+        "smear_pixels": float(n),
+        "smear_inlier_ratio": float(inl.mean()) if n else 0.0,
+        "smear_see_through": float((r > tol).mean()) if n else 1.0,
+        "smear_rmse_mm": float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("inf"),
+        "smear_sigma_px": float(sigma_px),
+    }
+
+
+def judge(scores: dict[str, float], noise_mm: float) -> list[str]:
+    """What fails (empty: accepted)."""
+    failures = []
+    if scores["smear_pixels"] < MIN_COMPARED_PIXELS:
+        failures.append(f"only {scores['smear_pixels']:.0f} returns compared < {MIN_COMPARED_PIXELS}")
+    if scores["smear_inlier_ratio"] < MIN_INLIER_RATIO:
+        failures.append(f"smeared inlier ratio {scores['smear_inlier_ratio']:.3f} < {MIN_INLIER_RATIO:.2f}")
+    if scores["smear_see_through"] > MAX_SEE_THROUGH:
+        failures.append(f"smeared see-through {scores['smear_see_through']:.3f} > {MAX_SEE_THROUGH:.2f}")
+    if scores["smear_rmse_mm"] > MAX_RMSE_SIGMAS * noise_mm:
+        failures.append(f"smeared rmse {scores['smear_rmse_mm']:.2f} mm > {MAX_RMSE_SIGMAS * noise_mm:.2f} mm")
+    if scores.get("truncation", 0.0) > MAX_TRUNCATION:
+        failures.append(f"truncated at the image border {scores['truncation']:.2f} > {MAX_TRUNCATION:.2f}")
+    if scores["smear_shift_mm"] > MAX_SHIFT_MM:
+        failures.append(f"moved {scores['smear_shift_mm']:.1f} mm from its start > {MAX_SHIFT_MM:.0f} mm")
+    return failures
+
+
+def window_for(model: PartModel, poses: list[np.ndarray], camera: Camera, T_base_camera: np.ndarray,
+               sigma0_px: float) -> Window | None:
+    """The window covering the model at all these poses, grown by the blur and room to move."""
+    margin = int(np.ceil(WINDOW_MARGIN_SIGMAS * SIGMA_RANGE * sigma0_px)) + WINDOW_MARGIN_PX
+    T_camera_base = invert(T_base_camera)
+    boxes = []
+    for T in poses:
+        r = render_model(model, T_camera_base @ T, camera, margin_px=margin)
+        if r.depth.size:
+            boxes.append((r.u0, r.v0, r.u0 + r.depth.shape[1], r.v0 + r.depth.shape[0]))
+    if not boxes:
+        return None
+    b = np.array(boxes)
+    u0, v0 = max(int(b[:, 0].min()), 0), max(int(b[:, 1].min()), 0)
+    u1, v1 = min(int(b[:, 2].max()), camera.width), min(int(b[:, 3].max()), camera.height)
+    if u1 - u0 < 8 or v1 - v0 < 8:
+        return None
+    return Window(u0, v0, u1, v1)
+
+
+@dataclass(frozen=True, eq=False)
+class Outcome:
+    model: PartModel
+    T_base_part: np.ndarray
+    verdict: Verdict
+
+
+def match(
+    starts: list[tuple[PartModel, np.ndarray]],
+    depth: np.ndarray,
+    camera: Camera,
+    T_base_camera: np.ndarray,
+    plane: Plane,
+    noise_mm: float,
+    edge_band_px: int,
+    blocked: np.ndarray | None = None,
+    segment_pixels: np.ndarray | None = None,
+) -> Outcome | None:
+    """The best smeared fit over the starting poses (the normal path's best first), judged; None
+    without starts. A fit that passes is still rejected if another distinct pose, or a
+    near-symmetric twin of it, passes the inlier ratio within AMBIGUITY_MARGIN.
+
+    The verdict's scores carry verify's names too, so a smeared detection ranks with the others
+    (verify.quality): inlier_ratio and free_space_violation are the smeared ones, fitness the
+    share of segment_pixels (flat image indices) the prediction explains, truncation the share of
+    the model outside the image."""
+    sigma0 = first_sigma_px(edge_band_px)
+    fits: list[tuple[PartModel, SmearFit]] = []
+    for model, T in _distinct(starts, plane)[:STARTS]:
+        scene = _scene_for(model, T, depth, camera, T_base_camera, plane, noise_mm, sigma0, blocked)
+        if scene is None:
+            continue
+        f = fit(model, T, scene, sigma0)
+        fits += [(model, f), *_twins(model, f, scene, sigma0)]
+    return _judged(fits, camera, T_base_camera, noise_mm, segment_pixels)
+
+
+def known_pose(
+    model: PartModel,
+    T_base_part: np.ndarray,
+    depth: np.ndarray,
+    camera: Camera,
+    T_base_camera: np.ndarray,
+    plane: Plane,
+    noise_mm: float,
+    edge_band_px: int,
+    blocked: np.ndarray | None = None,
+    segment_pixels: np.ndarray | None = None,
+) -> Verdict | None:
+    """Would this pose (a ground truth) pass here as it is? Only the blur width is fitted; its
+    near-symmetric twins are fitted in full. None where the path does not judge the part."""
+    sigma0 = first_sigma_px(edge_band_px)
+    scene = _scene_for(model, T_base_part, depth, camera, T_base_camera, plane, noise_mm, sigma0, blocked)
+    if scene is None:
+        return None
+    f = fit(model, T_base_part, scene, sigma0, pose_fixed=True)
+    # the known pose stays first: a twin must beat it to be chosen, as in match
+    outcome = _judged([(model, f), *_twins(model, f, scene, sigma0)], camera, T_base_camera, noise_mm,
+                      segment_pixels)
+    return None if outcome is None else outcome.verdict
+
+
+def _scene_for(model, T, depth, camera, T_base_camera, plane, noise_mm, sigma0, blocked) -> _Scene | None:
+    """The window around the model at T, or None if the part is not one this path can judge."""
+    window = window_for(model, [T], camera, T_base_camera, sigma0)
+    if window is None:
+        return None
+    scene = _Scene(depth, camera, T_base_camera, plane, window, blocked, noise_mm,
+                   int(np.ceil(BLUR_REACH_SIGMAS * sigma0)))
+    return scene if tall_pixels(model, T, scene) >= MIN_TALL_PIXELS else None
+
+
+def _twins(model: PartModel, f: SmearFit, scene: _Scene, sigma0: float) -> list[tuple[PartModel, SmearFit]]:
+    return [(model, fit(model, f.T_base_part @ S, scene, sigma0)) for S in near_symmetries(model)]
+
+
+def _judged(fits, camera, T_base_camera, noise_mm, segment_pixels) -> Outcome | None:
+    """The best fit judged; another distinct pose within AMBIGUITY_MARGIN makes it ambiguous."""
+    if not fits:
+        return None
+    ranked = sorted(fits, key=lambda mf: -mf[1].scores["smear_inlier_ratio"])  # stable: ties keep order
+    model, best = ranked[0]
+    rendering = render_model(model, invert(T_base_camera) @ best.T_base_part, camera)
+    scores = dict(best.scores)
+    scores.update(_verify_names(scores, best, segment_pixels, rendering, camera))
+    failures = judge(scores, noise_mm)
+    rival = next((f for m, f in ranked[1:] if not (m is model and same_pose(
+        f.T_base_part, best.T_base_part, model.symmetry_group, 1.0, 1.0))), None)
+    if not failures and rival is not None and (
+            rival.scores["smear_inlier_ratio"] >= best.scores["smear_inlier_ratio"] - AMBIGUITY_MARGIN):
+        failures.append(f"ambiguous: another pose explains the smeared returns as well "
+                        f"({rival.scores['smear_inlier_ratio']:.3f} vs {best.scores['smear_inlier_ratio']:.3f})")
+    reason = "; ".join(failures) if failures else "ok"
+    return Outcome(model, best.T_base_part, Verdict(not failures, reason, scores, rendering))
+
+
+def _verify_names(scores, best: SmearFit, segment_pixels, rendering, camera) -> dict[str, float]:
+    hit = np.isfinite(rendering.depth)
+    vv, uu = np.nonzero(hit)
+    vv, uu = vv + rendering.v0, uu + rendering.u0
+    inside = (uu >= 0) & (uu < camera.width) & (vv >= 0) & (vv < camera.height)
+    fitness = 1.0
+    if segment_pixels is not None and len(segment_pixels):
+        v, u = np.divmod(np.asarray(segment_pixels), camera.width)
+        w = best.window
+        inside_window = (u >= w.u0) & (u < w.u1) & (v >= w.v0) & (v < w.v1)
+        ok = np.zeros(len(v), dtype=bool)
+        ok[inside_window] = best.explained[v[inside_window] - w.v0, u[inside_window] - w.u0]
+        fitness = float(ok.mean())
+    return {
+        "inlier_ratio": scores["smear_inlier_ratio"],
+        "free_space_violation": scores["smear_see_through"],
+        "fitness": fitness,
+        "truncation": 1.0 - float(inside.mean()) if len(inside) else 1.0,
+    }
+
+
+def _distinct(starts: list[tuple[PartModel, np.ndarray]], plane: Plane) -> list[tuple[PartModel, np.ndarray]]:
+    out: list[tuple[PartModel, np.ndarray]] = []
+    for model, T in starts:
+        Ts = _snapped(model, T, plane)
+        if not any(m is model and same_pose(Ts, U, model.symmetry_group, 2.0, 2.0) for m, U in out):
+            out.append((model, Ts))
+    return out

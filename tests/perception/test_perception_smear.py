@@ -1,0 +1,175 @@
+"""Time of flight smears a bracket lying on its side into mixed pixels: the camera sees two 5-6 mm
+strips 50 mm above the belt, and 2 mm of edge smear leaves no clean return on them. The normal
+verification rejects even the true pose; perception.smear predicts the smear and judges by that.
+What it must never do is accept a wrong pose, a wrong part or a distractor."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from perception_scenes import REPO, box_object
+
+from cell.config_loader import load_recipe
+from cell.vision import model_spec
+from perception import detect as D
+from perception import smear
+from perception.geometry import pose, rotation_about, transform_points
+from sim_drivers import perception_bench as pb
+from sim_drivers.sensor_model import PROFILES, SceneObject, render_frame
+
+BRACKET = "l_bracket_80x50x40"
+BLANK = "blank_100x100x5"
+
+
+@pytest.fixture(scope="module")
+def holder(model_cache):
+    specs = [model_spec(load_recipe(p)) for p in sorted((REPO / "configs" / "parts").glob("*.yaml"))]
+    return pb._Models(specs, model_cache)
+
+
+def _on_its_side(holder, seed: int):
+    """The first single-part time-of-flight bench scene of this seed with a bracket on its side
+    (its 50 mm width upright)."""
+    for index in range(1, 80, 2):  # odd scenes hold the bracket
+        scene = pb.make_scene(index, "single", holder, "tof", seed)
+        (truth,) = scene.parts
+        if truth.name == BRACKET and abs(truth.T_base_object[2, 1]) > 0.99:
+            return scene
+    raise AssertionError(f"no bracket on its side in 80 scenes of seed {seed}")
+
+
+def _segmented(scene, holder):
+    largest = max(m.diameter for m in holder.models)
+    seg = D.segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT,
+                          D.OVERSIZE_RATIO * largest, holder.models)
+    (truth,) = scene.parts
+    ids = scene.object_ids.ravel()
+    segment = max(seg.segments, key=lambda s: int((ids[s.pixels] == truth.object_id).sum()))
+    blocked = D._others(D._foreground_labels(seg.segments, scene.depth.shape), segment)
+    return seg, segment, blocked
+
+
+def _judge(holder, scene, T, model_name=BRACKET, blocked=None):
+    seg, segment, own_blocked = _segmented(scene, holder)
+    return smear.known_pose(holder.by_name[model_name], T, np.asarray(scene.depth, float), pb.CAMERA,
+                            pb.T_BASE_CAMERA, seg.plane, seg.noise.depth_mm, seg.noise.edge_band_px,
+                            own_blocked if blocked is None else blocked, segment.pixels)
+
+
+def _turned(T, deg, about_part_axis=None):
+    """T turned by deg about the belt normal through the part's origin, or about a part axis."""
+    out = T.copy()
+    if about_part_axis is None:
+        out[:3, :3] = rotation_about((0, 0, 1), np.radians(deg))[:3, :3] @ T[:3, :3]
+    else:
+        out[:3, :3] = T[:3, :3] @ rotation_about(about_part_axis, np.radians(deg))[:3, :3]
+    return out
+
+
+def _shifted(T, dx, dy):
+    out = T.copy()
+    out[:2, 3] += (dx, dy)
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_bracket_on_its_side_is_found_through_the_smear(holder, seed):
+    scene = _on_its_side(holder, seed)
+    (truth,) = scene.parts
+    seg, segment, blocked = _segmented(scene, holder)
+    plain = D._verify(holder.by_name[BRACKET], truth.T_base_object, pb.T_BASE_CAMERA, np.asarray(scene.depth, float),
+                      pb.CAMERA, segment, pb.DETECT_PARAMS, seg.plane, seg.noise, blocked)
+    assert not plain.accepted, "precondition: the normal verification rejects even the true pose"
+    result = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS)
+    (found,) = result.detections
+    assert found.part_name == BRACKET and "smear_sigma_px" in found.scores
+    (scored,) = pb.score_scene(scene, [(found.part_name, found.T_base_part)], holder)["per_part"]
+    name, outcome, errors = scored
+    assert outcome == "success"
+    # measured 0.02-0.23 mm and 0.01-0.10 deg over 66 such brackets (seeds 0 and 1)
+    assert errors["t_err_mm"] < 0.5 and errors["r_err_deg"] < 0.5, errors
+    # the blur width is fitted: the sensor's 2 mm of smear at the belt's depth
+    depth = np.asarray(scene.depth, float)
+    expected_px = PROFILES["tof"].edge_smear_mm * pb.CAMERA.fx / float(np.nanmedian(depth))
+    assert found.scores["smear_sigma_px"] == pytest.approx(expected_px, rel=0.1)
+
+
+def test_the_true_pose_passes_and_poses_off_by_a_millimetre_or_a_degree_fail(holder):
+    scene = _on_its_side(holder, 0)
+    T = scene.parts[0].T_base_object
+    truth = _judge(holder, scene, T)
+    assert truth is not None and truth.accepted, truth and truth.reason
+    wrong = {
+        "shifted 1 mm along x": _shifted(T, 1.0, 0.0),
+        "shifted 1 mm along y": _shifted(T, 0.0, 1.0),
+        "turned 2 deg": _turned(T, 2.0),
+        "half a turn about the belt normal": _turned(T, 180.0),
+        "on its other side": _turned(T, 180.0, about_part_axis=(1, 0, 0)),
+    }
+    for what, Tw in wrong.items():
+        verdict = _judge(holder, scene, Tw)
+        assert verdict is not None and not verdict.accepted, what
+    # nor is another part in its place (the blank, on its edge there, stands 100 mm tall)
+    other = _judge(holder, scene, T, BLANK)
+    assert other is not None and not other.accepted
+
+
+def test_a_neighbours_pixels_do_not_hide_a_wrong_pose(holder):
+    """Pixels of other segments are left out of the fit, but not out of the judgement where the
+    model claims material: a pose turned by a half turn, with every pixel around the true part
+    said to be another segment's, still shows the belt where it puts its flange."""
+    scene = _on_its_side(holder, 1)
+    T = scene.parts[0].T_base_object
+    _, segment, _ = _segmented(scene, holder)
+    blocked = np.ones(scene.depth.shape, dtype=bool)
+    blocked.ravel()[segment.pixels] = False
+    verdict = _judge(holder, scene, _turned(T, 180.0), blocked=blocked)
+    assert verdict is not None and not verdict.accepted
+    assert "see-through" in verdict.reason
+
+
+def test_fine_sensors_and_low_parts_are_left_to_the_normal_verification(holder):
+    assert not smear.applies(edge_band_px=6, noisy=False)  # stereo and structured light
+    assert not smear.applies(edge_band_px=2, noisy=True)
+    assert smear.applies(edge_band_px=5, noisy=True)
+    blank_scene = pb.make_scene(0, "single", holder, "tof", 0)
+    (truth,) = blank_scene.parts
+    assert truth.name == BLANK
+    assert _judge(holder, blank_scene, truth.T_base_object, BLANK) is None
+
+
+@pytest.mark.parametrize(
+    "extents",
+    [(80.0, 5.0, 50.0), (6.0, 40.0, 50.0), (80.0, 6.0, 40.0), (100.0, 60.0, 45.0), (60.0, 60.0, 40.0)],
+    # walls like the strips a bracket on its side shows (its base, its flange), and tall blocks
+    ids=["base-like wall", "flange-like wall", "lower wall", "block", "cube"],
+)
+def test_a_tall_distractor_is_not_accepted_through_the_smear(holder, extents):
+    T = pose(rotation_about((0, 0, 1), 0.4), (455.0, 5.0, extents[2] / 2))
+    belt = box_object((2000.0, 2000.0, 10.0), pose(t=(450.0, 0.0, -5.0)), pb.BELT_ID)
+    frame, _ = render_frame([belt, box_object(extents, T, 7)], pb.T_BASE_CAMERA, pb.INTRINSICS, PROFILES["tof"],
+                            np.random.default_rng(3))
+    result = D.detect(frame.points, frame.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS)
+    assert result.detections == []
+    assert result.rejections and all(r.reason for r in result.rejections)
+    assert result.timings_ms["smear"] > 0.0, "the smear path judged it too"
+
+
+def test_two_brackets_side_by_side_are_both_found(holder):
+    """Clutter: two brackets on their sides, 70 mm apart. Each one's smear reaches the other's
+    segment; each is fitted without the other's pixels and judged where its model lies."""
+    objects = [box_object((2000.0, 2000.0, 10.0), pose(t=(450.0, 0.0, -5.0)), pb.BELT_ID)]
+    model = holder.by_name[BRACKET]
+    v, f = holder.meshes[BRACKET]
+    on_side = rotation_about((1, 0, 0), np.pi / 2)
+    lowest = transform_points(on_side, v)[:, 2].min()
+    poses = [pose(rotation_about((0, 0, 1), 0.3), (430.0, -35.0, 0.0)) @ pose(t=(0, 0, -lowest)) @ on_side,
+             pose(rotation_about((0, 0, 1), -0.5), (470.0, 35.0, 0.0)) @ pose(t=(0, 0, -lowest)) @ on_side]
+    objects += [SceneObject(v, f, T, k + 1) for k, T in enumerate(poses)]
+    frame, _ = render_frame(objects, pb.T_BASE_CAMERA, pb.INTRINSICS, PROFILES["tof"], np.random.default_rng(5))
+    result = D.detect(frame.points, frame.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS)
+    assert len(result.detections) == 2, [r.reason for r in result.rejections]
+    for T in poses:
+        d = min(result.detections, key=lambda d: np.linalg.norm(d.T_base_part[:3, 3] - T[:3, 3]))
+        assert d.part_name == model.name and "smear_sigma_px" in d.scores
+        assert np.linalg.norm(d.T_base_part[:3, 3] - T[:3, 3]) < 0.5
