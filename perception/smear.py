@@ -46,8 +46,15 @@ WINDOW_MARGIN_SIGMAS = 3.0  # the window reaches this far past the model (the bl
 WINDOW_MARGIN_PX = 8  # ... and this much more (room for the pose to move)
 STARTS = 3  # distinct poses from the normal path refined here, best first
 ITERATIONS = 10
+# Starts after the first are fitted this many iterations, and on only if they come within the gap
+# of the best fit's inlier ratio: measured on brackets on their side, the starts that were not the
+# part ended 0.6-0.9 below it after the full fit.
+SCREEN_ITERATIONS, SCREEN_GAP = 3, 0.3
 STEP_PX = 0.1  # the blur width's numerical derivative step
-CONVERGED = np.array([0.01, 0.01, 0.01, 0.01])  # mm, mm, deg, px: a step this small ends the fit
+CONVERGED = np.array([0.02, 0.02, 0.02, 0.02])  # mm, mm, deg, px: a step this small ends the fit
+# The step's direction needs far fewer pixels than the cost: the pose's derivatives are taken on
+# every second pixel of every second row (a quarter), the cost on all of them.
+JACOBIAN_STRIDE = 2
 CAUCHY_SIGMAS = 3.0  # robust scale: flying pixels (1 % of returns) and dropouts weigh little
 MAX_SHIFT_MM = 8.0  # a pose that wanders farther than this from its start is not the start's part
 # Acceptance. At the true pose (brackets on their side, 1.5 mm noise): 0.957-0.968 of the returns
@@ -92,6 +99,7 @@ class SmearFit:
     cost: float
     window: Window
     explained: np.ndarray  # (window) bool: returns the prediction explains within tolerance
+    start_centre: np.ndarray  # where the model's centroid started (base frame)
 
 
 class _Scene:
@@ -108,11 +116,16 @@ class _Scene:
         dot = n[0] * (uu - camera.cx) / camera.fx + n[1] * (vv - camera.cy) / camera.fy + n[2]
         with np.errstate(divide="ignore"):
             self.belt = np.where(dot < 0, -d / dot, np.inf)  # depth of the belt per pixel
-        # another segment's pixels are not this part's to predict, nor those its smear reaches
-        self.compared = np.isfinite(self.observed) & np.isfinite(self.belt)
+        self.valid = np.isfinite(self.observed) & np.isfinite(self.belt)
+        # another segment's pixels, and those its smear reaches, are not this part's to predict,
+        # unless the model lies on them (a fragment of the same part: a bracket standing on its
+        # flange shows the top edge of its base, 80 mm up, as a segment of its own)
+        self.near_others = np.zeros_like(self.valid)
         if blocked is not None and blocked[sl].any():
-            self.compared &= ~grown(blocked[sl], blocked_reach_px)
+            self.near_others = grown(blocked[sl], blocked_reach_px)
         self.noise_mm = noise_mm
+        self.grid = np.zeros(self.valid.shape, dtype=bool)
+        self.grid[::JACOBIAN_STRIDE, ::JACOBIAN_STRIDE] = True
         # in-plane axes of the belt, for moving a pose across it
         up = plane.normal / np.linalg.norm(plane.normal)
         e1 = np.cross(up, [0.0, 1.0, 0.0] if abs(up[0]) > 0.9 else [1.0, 0.0, 0.0])
@@ -147,26 +160,31 @@ class _Scene:
             sharp[sl] = np.fmin(r.depth[a0 - r.v0 : a1 - r.v0, b0 - r.u0 : b1 - r.u0], sharp[sl])
         return sharp
 
-    def image_motion(self, predicted: np.ndarray, centre: np.ndarray) -> np.ndarray:
-        """(3, H, W, 2): how the surface seen at each window pixel moves in the image (px) per mm
-        of shift along each belt axis and per degree of turn about the belt normal through
-        `centre`. For the Gauss-Newton Jacobian only (the cost itself is rendered exactly)."""
+    def image_motion(self, predicted: np.ndarray, centre: np.ndarray, where: np.ndarray) -> np.ndarray:
+        """(3, N, 2): how the surface seen at the window pixels `where` (bool, window shape) moves
+        in the image (px) per mm of shift along each belt axis and per degree of turn about the
+        belt normal through `centre`. For the Gauss-Newton Jacobian only (the cost itself is
+        rendered exactly)."""
         w, cam = self.window, self.camera
-        vv, uu = np.mgrid[w.v0 : w.v1, w.u0 : w.u1]
-        z = np.where(np.isfinite(predicted), predicted, 1.0)
-        x = (uu - cam.cx) / cam.fx * z
-        y = (vv - cam.cy) / cam.fy * z
+        vv, uu = np.nonzero(where)
+        z = predicted[vv, uu]
+        x = (uu + w.u0 - cam.cx) / cam.fx * z
+        y = (vv + w.v0 - cam.cy) / cam.fy * z
         X_cam = np.stack([x, y, z], axis=-1)
         R_cb = self.T_camera_base[:3, :3]
         e1, e2, up = self.axes
         X_base = X_cam @ self.T_base_camera[:3, :3].T + self.T_base_camera[:3, 3]
         turn = np.cross(up, X_base - centre) * np.radians(1.0)
         motions = [np.broadcast_to(R_cb @ e1, X_cam.shape), np.broadcast_to(R_cb @ e2, X_cam.shape), turn @ R_cb.T]
-        out = np.empty((3, *z.shape, 2))
+        out = np.empty((3, len(z), 2))
         for k, dX in enumerate(motions):
-            out[k, ..., 0] = cam.fx * (dX[..., 0] * z - x * dX[..., 2]) / z**2
-            out[k, ..., 1] = cam.fy * (dX[..., 1] * z - y * dX[..., 2]) / z**2
+            out[k, :, 0] = cam.fx * (dX[:, 0] * z - x * dX[:, 2]) / z**2
+            out[k, :, 1] = cam.fy * (dX[:, 1] * z - y * dX[:, 2]) / z**2
         return out
+
+    def compared(self, sharp: np.ndarray) -> np.ndarray:
+        """The returns this part's prediction is compared with, the model as in `sharp`."""
+        return self.valid & (~self.near_others | (sharp < self.belt - 1e-6))
 
     @staticmethod
     def blurred(sharp: np.ndarray, sigma_px: float) -> np.ndarray:
@@ -204,31 +222,48 @@ def _cost(r: np.ndarray, scale: float) -> float:
     return float(np.sum(np.log1p((r / scale) ** 2)))
 
 
-def fit(model: PartModel, T_start: np.ndarray, scene: _Scene, sigma0_px: float, pose_fixed: bool = False) -> SmearFit:
+def fit(
+    model: PartModel,
+    T_start: np.ndarray,
+    scene: _Scene,
+    sigma0_px: float,
+    pose_fixed: bool = False,
+    iterations: int = ITERATIONS,
+    resumed: SmearFit | None = None,
+) -> SmearFit:
     """Gauss-Newton (Cauchy-weighted, Levenberg damped) on (shift, turn, blur width). The pose's
     derivatives come from the prediction's image gradient and the motion of what each pixel sees
     (one rendering per step, not one per parameter); the blur width's by blurring again.
-    pose_fixed: the pose is kept as given (a known pose, judged), only the blur width is fitted."""
+    pose_fixed: the pose is kept as given (a known pose, judged), only the blur width is fitted.
+    resumed: a screened fit carried on (from its pose and blur; its shift counts from its start)."""
     T0 = T_start if pose_fixed else _snapped(model, T_start, scene.plane)
     centre = transform_points(T0, model.points.mean(axis=0)[None])[0]
+    origin = centre if resumed is None else resumed.start_centre
     lo, hi = MIN_SIGMA_PX, SIGMA_RANGE * sigma0_px
-    p = np.array([0.0, 0.0, 0.0, sigma0_px])
+    p = np.array([0.0, 0.0, 0.0, sigma0_px if resumed is None else resumed.sigma_px])
     scale = CAUCHY_SIGMAS * scene.noise_mm
     sharp = scene.unblurred(model, T0)
+    compared = scene.compared(sharp)  # fixed through the fit, so costs compare
+    sampled = scene.grid[compared]  # per compared pixel: does it enter the pose's Jacobian
     predicted = scene.blurred(sharp, p[3])
-    r = (scene.observed - predicted)[scene.compared]
+    r = (scene.observed - predicted)[compared]
     cost = _cost(r, scale)
     damping = 1e-3
-    for _ in range(ITERATIONS):
-        J = np.empty((len(r), 4))
-        gv, gu = np.gradient(predicted)
-        e1, e2, _ = scene.axes
-        motion = scene.image_motion(predicted, centre + p[0] * e1 + p[1] * e2)
-        for k in range(3):
-            J[:, k] = (gu * motion[k, ..., 0] + gv * motion[k, ..., 1])[scene.compared]  # r = O - P(u - motion)
-        if pose_fixed:
-            J[:, :3] = 0.0
-        J[:, 3] = -(scene.blurred(sharp, p[3] + STEP_PX) - predicted)[scene.compared] / STEP_PX
+    for _ in range(iterations):
+        J = np.zeros((len(r), 4))  # the pose's columns on every JACOBIAN_STRIDE-th pixel only
+        if not pose_fixed:
+            gv, gu = np.gradient(predicted)
+            gu, gv = gu[compared], gv[compared]
+            # only where the prediction changes across the image does the pose move it (the part
+            # and its blur's reach; the belt elsewhere is flat)
+            moving = (np.abs(gu) + np.abs(gv) > 1e-9) & sampled
+            where = np.zeros_like(compared)
+            where[compared] = moving
+            e1, e2, _ = scene.axes
+            motion = scene.image_motion(predicted, centre + p[0] * e1 + p[1] * e2, where)
+            for k in range(3):  # r = O - P(u - motion)
+                J[moving, k] = gu[moving] * motion[k, :, 0] + gv[moving] * motion[k, :, 1]
+        J[:, 3] = -(scene.blurred(sharp, p[3] + STEP_PX) - predicted)[compared] / STEP_PX
         w = _cauchy_weights(r, scale)
         H = J.T @ (J * w[:, None])
         g = -J.T @ (w * r)
@@ -239,7 +274,7 @@ def fit(model: PartModel, T_start: np.ndarray, scene: _Scene, sigma0_px: float, 
             q[3] = np.clip(q[3], lo, hi)
             sharp_q = scene.unblurred(model, scene.moved(T0, centre, q))
             predicted_q = scene.blurred(sharp_q, q[3])
-            r_q = (scene.observed - predicted_q)[scene.compared]
+            r_q = (scene.observed - predicted_q)[compared]
             cost_q = _cost(r_q, scale)
             if cost_q < cost:
                 p, sharp, predicted, r, cost, improved = q, sharp_q, predicted_q, r_q, cost_q, True
@@ -250,22 +285,22 @@ def fit(model: PartModel, T_start: np.ndarray, scene: _Scene, sigma0_px: float, 
             break
     T = scene.moved(T0, centre, p)
     scores = _scores(scene, sharp, predicted, p[3])
-    scores["smear_shift_mm"] = float(np.hypot(p[0], p[1]))
+    e1, e2, up = scene.axes
+    moved = centre + p[0] * e1 + p[1] * e2 - origin
+    scores["smear_shift_mm"] = float(np.linalg.norm(moved - (moved @ up) * up))
     with np.errstate(invalid="ignore"):
         explained = np.abs(scene.observed - predicted) <= CAUCHY_SIGMAS * scene.noise_mm
-    return SmearFit(T, float(p[3]), scores, cost, scene.window, explained)
+    return SmearFit(T, float(p[3]), scores, cost, scene.window, explained, origin)
 
 
 def _scores(scene: _Scene, sharp: np.ndarray, predicted: np.ndarray, sigma_px: float) -> dict[str, float]:
-    """Agreement over the returns above the belt, in the prediction or observed. The fit leaves
-    out what another segment's smear reaches; the judgement does so only where the model claims
-    no material: a pose whose body lay on a neighbour's pixels would go unchecked there (a
-    bracket's base strip, its flange a segment of its own, fitted turned by a half turn)."""
+    """Agreement over the returns above the belt, in the prediction or observed, that the part's
+    prediction is compared with (_Scene.compared: where the model lies, another segment's pixels
+    count too, or a pose whose body lay on a neighbour's would go unchecked there)."""
     tol = CAUCHY_SIGMAS * scene.noise_mm
     with np.errstate(invalid="ignore"):
         above = ((scene.belt - predicted) > tol) | ((scene.belt - scene.observed) > tol)
-    on_model = sharp < scene.belt - 1e-6
-    judged = above & (scene.compared | (on_model & np.isfinite(scene.observed)))
+    judged = above & scene.compared(sharp)
     r = (scene.observed - predicted)[judged]
     inl = np.abs(r) <= tol
     n = len(r)
@@ -348,7 +383,14 @@ def match(
         scene = _scene_for(model, T, depth, camera, T_base_camera, plane, noise_mm, sigma0, blocked)
         if scene is None:
             continue
-        f = fit(model, T, scene, sigma0)
+        if not fits:
+            f = fit(model, T, scene, sigma0)
+        else:
+            # a later start only matters if it could rival the best: screened first
+            f = fit(model, T, scene, sigma0, iterations=SCREEN_ITERATIONS)
+            best = max(g.scores["smear_inlier_ratio"] for _, g in fits)
+            if f.scores["smear_inlier_ratio"] >= best - SCREEN_GAP:
+                f = fit(model, f.T_base_part, scene, sigma0, resumed=f)
         fits += [(model, f), *_twins(model, f, scene, sigma0)]
     return _judged(fits, camera, T_base_camera, noise_mm, segment_pixels)
 
