@@ -10,8 +10,8 @@ judge by. Such a segment is rejected by the normal path even at its true pose.
 Here the observation is predicted instead: the model rendered over the belt at the pose, blurred
 by a Gaussian of the sensor's smear width, is compared with every return in a window around the
 part. Measured on time-of-flight brackets on their side, the true pose explains 96 % of the
-returns above the belt; 0.5 mm or 1 deg off, 78-93 %, and the blur width is sharp too (its true
-value is the best; 20 % off costs 5 points). So the pose (across the belt and about its normal;
+returns above the belt; 0.5 mm or 1 deg off, 78-93 %. The blur width is sharp too: its true
+value is the best, and 20 % off costs 5 points. So the pose (across the belt and about its normal;
 height and tilt come from the face it lies on) and the blur width are fitted by Gauss-Newton on a
 robust cost, from the normal path's best poses, and accepted only if the prediction explains the
 window and no other pose (another start, a near-symmetric twin) explains it about as well.
@@ -45,6 +45,8 @@ BLUR_REACH_SIGMAS = 2.5  # another segment's smear reaches this far (the blur is
 WINDOW_MARGIN_SIGMAS = 3.0  # the window reaches this far past the model (the blur's tail) ...
 WINDOW_MARGIN_PX = 8  # ... and this much more (room for the pose to move)
 STARTS = 3  # distinct poses from the normal path refined here, best first
+SAME_START_MM, SAME_START_DEG = 2.0, 2.0  # starts this close are one start
+SAME_POSE_MM, SAME_POSE_DEG = 1.0, 1.0  # fits this close are one pose (not rivals)
 ITERATIONS = 10
 # Starts after the first are fitted this many iterations, and on only if they come within the gap
 # of the best fit's inlier ratio: measured on brackets on their side, the starts that were not the
@@ -57,8 +59,10 @@ CONVERGED = np.array([0.02, 0.02, 0.02, 0.02])  # mm, mm, deg, px: a step this s
 JACOBIAN_STRIDE = 2
 CAUCHY_SIGMAS = 3.0  # robust scale: flying pixels (1 % of returns) and dropouts weigh little
 MAX_SHIFT_MM = 8.0  # a pose that wanders farther than this from its start is not the start's part
-# Acceptance. At the true pose (brackets on their side, 1.5 mm noise): 0.957-0.968 of the returns
-# above the belt within 3 sigma, 0.4-0.5 % seen through the model; 0.5 mm off: 0.78-0.88.
+# Acceptance, measured over the fits this path made on 200 + 200 single and 50 + 50 clutter
+# time-of-flight scenes (seeds 0 and 1): the fits within 1 mm / 1 deg of a true pose explained
+# 0.918-0.98 of the returns above the belt (single), 0.86-0.93 (clutter, next to neighbours), with
+# 0.3-2.3 % seen through; every other fit at most 0.79, with 19 % or more seen through.
 MIN_INLIER_RATIO = 0.90
 MAX_SEE_THROUGH = 0.02
 MAX_RMSE_SIGMAS = 1.5  # inlier rmse over the depth noise (true poses: 1.16-1.23)
@@ -74,12 +78,13 @@ def applies(edge_band_px: int, noisy: bool) -> bool:
 
 
 def first_sigma_px(edge_band_px: int) -> float:
+    """The blur width (px) the fit starts from, and whose SIGMA_RANGE multiple bounds it."""
     return max(MIN_SIGMA_PX, (edge_band_px - 1) / RISE_SIGMAS)
 
 
 @dataclass(frozen=True)
 class Window:
-    """A fixed image window: everything the prediction of one segment is compared over."""
+    """A fixed image window (end exclusive): everything one part's prediction is compared over."""
 
     u0: int
     v0: int
@@ -96,7 +101,6 @@ class SmearFit:
     T_base_part: np.ndarray
     sigma_px: float
     scores: dict[str, float]
-    cost: float
     window: Window
     explained: np.ndarray  # (window) bool: returns the prediction explains within tolerance
     start_centre: np.ndarray  # where the model's centroid started (base frame)
@@ -290,7 +294,7 @@ def fit(
     scores["smear_shift_mm"] = float(np.linalg.norm(moved - (moved @ up) * up))
     with np.errstate(invalid="ignore"):
         explained = np.abs(scene.observed - predicted) <= CAUCHY_SIGMAS * scene.noise_mm
-    return SmearFit(T, float(p[3]), scores, cost, scene.window, explained, origin)
+    return SmearFit(T, float(p[3]), scores, scene.window, explained, origin)
 
 
 def _scores(scene: _Scene, sharp: np.ndarray, predicted: np.ndarray, sigma_px: float) -> dict[str, float]:
@@ -331,21 +335,16 @@ def judge(scores: dict[str, float], noise_mm: float) -> list[str]:
     return failures
 
 
-def window_for(model: PartModel, poses: list[np.ndarray], camera: Camera, T_base_camera: np.ndarray,
+def window_for(model: PartModel, T: np.ndarray, camera: Camera, T_base_camera: np.ndarray,
                sigma0_px: float) -> Window | None:
-    """The window covering the model at all these poses, grown by the blur and room to move."""
+    """The window (clipped to the image) covering the model at T, grown by the blur's reach and
+    room to move; None if too little of it is in the image."""
     margin = int(np.ceil(WINDOW_MARGIN_SIGMAS * SIGMA_RANGE * sigma0_px)) + WINDOW_MARGIN_PX
-    T_camera_base = invert(T_base_camera)
-    boxes = []
-    for T in poses:
-        r = render_model(model, T_camera_base @ T, camera, margin_px=margin)
-        if r.depth.size:
-            boxes.append((r.u0, r.v0, r.u0 + r.depth.shape[1], r.v0 + r.depth.shape[0]))
-    if not boxes:
+    r = render_model(model, invert(T_base_camera) @ T, camera, margin_px=margin)
+    if not r.depth.size:
         return None
-    b = np.array(boxes)
-    u0, v0 = max(int(b[:, 0].min()), 0), max(int(b[:, 1].min()), 0)
-    u1, v1 = min(int(b[:, 2].max()), camera.width), min(int(b[:, 3].max()), camera.height)
+    u0, v0 = max(r.u0, 0), max(r.v0, 0)
+    u1, v1 = min(r.u0 + r.depth.shape[1], camera.width), min(r.v0 + r.depth.shape[0], camera.height)
     if u1 - u0 < 8 or v1 - v0 < 8:
         return None
     return Window(u0, v0, u1, v1)
@@ -422,7 +421,7 @@ def known_pose(
 
 def _scene_for(model, T, depth, camera, T_base_camera, plane, noise_mm, sigma0, blocked) -> _Scene | None:
     """The window around the model at T, or None if the part is not one this path can judge."""
-    window = window_for(model, [T], camera, T_base_camera, sigma0)
+    window = window_for(model, T, camera, T_base_camera, sigma0)
     if window is None:
         return None
     scene = _Scene(depth, camera, T_base_camera, plane, window, blocked, noise_mm,
@@ -445,7 +444,7 @@ def _judged(fits, camera, T_base_camera, noise_mm, segment_pixels) -> Outcome | 
     scores.update(_verify_names(scores, best, segment_pixels, rendering, camera))
     failures = judge(scores, noise_mm)
     rival = next((f for m, f in ranked[1:] if not (m is model and same_pose(
-        f.T_base_part, best.T_base_part, model.symmetry_group, 1.0, 1.0))), None)
+        f.T_base_part, best.T_base_part, model.symmetry_group, SAME_POSE_MM, SAME_POSE_DEG))), None)
     if not failures and rival is not None and (
             rival.scores["smear_inlier_ratio"] >= best.scores["smear_inlier_ratio"] - AMBIGUITY_MARGIN):
         failures.append(f"ambiguous: another pose explains the smeared returns as well "
@@ -476,9 +475,11 @@ def _verify_names(scores, best: SmearFit, segment_pixels, rendering, camera) -> 
 
 
 def _distinct(starts: list[tuple[PartModel, np.ndarray]], plane: Plane) -> list[tuple[PartModel, np.ndarray]]:
+    """The starts set down on their faces, in order, without repeats."""
     out: list[tuple[PartModel, np.ndarray]] = []
     for model, T in starts:
         Ts = _snapped(model, T, plane)
-        if not any(m is model and same_pose(Ts, U, model.symmetry_group, 2.0, 2.0) for m, U in out):
+        if not any(m is model and same_pose(Ts, U, model.symmetry_group, SAME_START_MM, SAME_START_DEG)
+                   for m, U in out):
             out.append((model, Ts))
     return out
