@@ -59,10 +59,11 @@ CONVERGED = np.array([0.02, 0.02, 0.02, 0.02])  # mm, mm, deg, px: a step this s
 JACOBIAN_STRIDE = 2
 CAUCHY_SIGMAS = 3.0  # robust scale: flying pixels (1 % of returns) and dropouts weigh little
 MAX_SHIFT_MM = 8.0  # a pose that wanders farther than this from its start is not the start's part
-# Acceptance, measured over the fits this path made on 200 + 200 single and 50 + 50 clutter
-# time-of-flight scenes (seeds 0 and 1): the fits within 1 mm / 1 deg of a true pose explained
-# 0.918-0.98 of the returns above the belt (single), 0.86-0.93 (clutter, next to neighbours), with
-# 0.3-2.3 % seen through; every other fit at most 0.79, with 19 % or more seen through.
+# Acceptance, measured over the fits this path made on 200 single time-of-flight scenes each of
+# seeds 0 and 1, and 50 clutter scenes each of seeds 0-2: the fits within 1 mm / 1 deg of a true
+# pose explained 0.917-0.98 of the returns above the belt (single), 0.86-0.93 (clutter, next to
+# neighbours), with 0.3-2.3 % seen through; every other fit at most 0.80, with 18 % or more seen
+# through.
 MIN_INLIER_RATIO = 0.90
 MAX_SEE_THROUGH = 0.02
 MAX_RMSE_SIGMAS = 1.5  # inlier rmse over the depth noise (true poses: 1.16-1.23)
