@@ -786,8 +786,9 @@ class _FrameMatcher:
             return None
         t = time.perf_counter()
         ranked = sorted(cands, key=lambda c: -c.quality)
-        out = smear.match([(c.model, c.T_base_part) for c in ranked], self.depth, self.camera, self.T_base_camera,
-                          self.seg.plane, noise.depth_mm, noise.edge_band_px, _others(self.labels, segment),
+        frame = smear.Frame(self.depth, self.camera, self.T_base_camera, self.seg.plane, noise.depth_mm,
+                            noise.edge_band_px)
+        out = smear.match([(c.model, c.T_base_part) for c in ranked], frame, _others(self.labels, segment),
                           segment.pixels)
         self.timings["smear"] = self.timings.get("smear", 0.0) + (time.perf_counter() - t) * 1e3
         if out is None:
@@ -966,8 +967,8 @@ def verify_known_pose(
     noise = seg.noise
     if not verdict.accepted and smear.applies(noise.edge_band_px, noise.depth_mm > NOISY_SENSOR_MM):
         # as detection does after the normal path: judged through the sensor's smear
-        smeared = smear.known_pose(model, T_base_part, depth, camera, T_base_camera, seg.plane, noise.depth_mm,
-                                   noise.edge_band_px, blocked, segment.pixels)
+        frame = smear.Frame(depth, camera, T_base_camera, seg.plane, noise.depth_mm, noise.edge_band_px)
+        smeared = smear.known_pose(model, T_base_part, frame, blocked, segment.pixels)
         return verdict if smeared is None else smeared
     if not verdict.accepted or not near_symmetries(model):
         return verdict

@@ -358,14 +358,22 @@ class Outcome:
     verdict: Verdict
 
 
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """What the path needs of one frame: its depth (H, W, mm, NaN = no return), the camera, the
+    belt (base frame), and the noise and edge band the frame itself shows (detect.SensorNoise)."""
+
+    depth: np.ndarray
+    camera: Camera
+    T_base_camera: np.ndarray
+    plane: Plane
+    noise_mm: float
+    edge_band_px: int
+
+
 def match(
     starts: list[tuple[PartModel, np.ndarray]],
-    depth: np.ndarray,
-    camera: Camera,
-    T_base_camera: np.ndarray,
-    plane: Plane,
-    noise_mm: float,
-    edge_band_px: int,
+    frame: Frame,
     blocked: np.ndarray | None = None,
     segment_pixels: np.ndarray | None = None,
 ) -> Outcome | None:
@@ -377,10 +385,10 @@ def match(
     (verify.quality): inlier_ratio and free_space_violation are the smeared ones, fitness the
     share of segment_pixels (flat image indices) the prediction explains, truncation the share of
     the model outside the image."""
-    sigma0 = first_sigma_px(edge_band_px)
+    sigma0 = first_sigma_px(frame.edge_band_px)
     fits: list[tuple[PartModel, SmearFit]] = []
-    for model, T in _distinct(starts, plane)[:STARTS]:
-        scene = _scene_for(model, T, depth, camera, T_base_camera, plane, noise_mm, sigma0, blocked)
+    for model, T in _distinct(starts, frame.plane)[:STARTS]:
+        scene = _scene_for(model, T, frame, sigma0, blocked)
         if scene is None:
             continue
         if not fits:
@@ -392,40 +400,34 @@ def match(
             if f.scores["smear_inlier_ratio"] >= best - SCREEN_GAP:
                 f = fit(model, f.T_base_part, scene, sigma0, resumed=f)
         fits += [(model, f), *_twins(model, f, scene, sigma0)]
-    return _judged(fits, camera, T_base_camera, noise_mm, segment_pixels)
+    return _judged(fits, frame, segment_pixels)
 
 
 def known_pose(
     model: PartModel,
     T_base_part: np.ndarray,
-    depth: np.ndarray,
-    camera: Camera,
-    T_base_camera: np.ndarray,
-    plane: Plane,
-    noise_mm: float,
-    edge_band_px: int,
+    frame: Frame,
     blocked: np.ndarray | None = None,
     segment_pixels: np.ndarray | None = None,
 ) -> Verdict | None:
     """Would this pose (a ground truth) pass here as it is? Only the blur width is fitted; its
     near-symmetric twins are fitted in full. None where the path does not judge the part."""
-    sigma0 = first_sigma_px(edge_band_px)
-    scene = _scene_for(model, T_base_part, depth, camera, T_base_camera, plane, noise_mm, sigma0, blocked)
+    sigma0 = first_sigma_px(frame.edge_band_px)
+    scene = _scene_for(model, T_base_part, frame, sigma0, blocked)
     if scene is None:
         return None
     f = fit(model, T_base_part, scene, sigma0, pose_fixed=True)
     # the known pose stays first: a twin must beat it to be chosen, as in match
-    outcome = _judged([(model, f), *_twins(model, f, scene, sigma0)], camera, T_base_camera, noise_mm,
-                      segment_pixels)
+    outcome = _judged([(model, f), *_twins(model, f, scene, sigma0)], frame, segment_pixels)
     return None if outcome is None else outcome.verdict
 
 
-def _scene_for(model, T, depth, camera, T_base_camera, plane, noise_mm, sigma0, blocked) -> _Scene | None:
+def _scene_for(model: PartModel, T: np.ndarray, frame: Frame, sigma0: float, blocked) -> _Scene | None:
     """The window around the model at T, or None if the part is not one this path can judge."""
-    window = window_for(model, T, camera, T_base_camera, sigma0)
+    window = window_for(model, T, frame.camera, frame.T_base_camera, sigma0)
     if window is None:
         return None
-    scene = _Scene(depth, camera, T_base_camera, plane, window, blocked, noise_mm,
+    scene = _Scene(frame.depth, frame.camera, frame.T_base_camera, frame.plane, window, blocked, frame.noise_mm,
                    int(np.ceil(BLUR_REACH_SIGMAS * sigma0)))
     return scene if tall_pixels(model, T, scene) >= MIN_TALL_PIXELS else None
 
@@ -434,16 +436,16 @@ def _twins(model: PartModel, f: SmearFit, scene: _Scene, sigma0: float) -> list[
     return [(model, fit(model, f.T_base_part @ S, scene, sigma0)) for S in near_symmetries(model)]
 
 
-def _judged(fits, camera, T_base_camera, noise_mm, segment_pixels) -> Outcome | None:
+def _judged(fits, frame: Frame, segment_pixels) -> Outcome | None:
     """The best fit judged; another distinct pose within AMBIGUITY_MARGIN makes it ambiguous."""
     if not fits:
         return None
     ranked = sorted(fits, key=lambda mf: -mf[1].scores["smear_inlier_ratio"])  # stable: ties keep order
     model, best = ranked[0]
-    rendering = render_model(model, invert(T_base_camera) @ best.T_base_part, camera)
+    rendering = render_model(model, invert(frame.T_base_camera) @ best.T_base_part, frame.camera)
     scores = dict(best.scores)
-    scores.update(_verify_names(scores, best, segment_pixels, rendering, camera))
-    failures = judge(scores, noise_mm)
+    scores.update(_verify_names(scores, best, segment_pixels, rendering, frame.camera))
+    failures = judge(scores, frame.noise_mm)
     rival = next((f for m, f in ranked[1:] if not (m is model and same_pose(
         f.T_base_part, best.T_base_part, model.symmetry_group, SAME_POSE_MM, SAME_POSE_DEG))), None)
     if not failures and rival is not None and (

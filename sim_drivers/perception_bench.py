@@ -517,7 +517,7 @@ def _method_summary(rows: list[dict]) -> dict:
         for reason in r.get("reasons", []):
             for key in _criteria(reason):
                 reasons[key] = reasons.get(key, 0) + 1
-    out["rejection_reasons"] = dict(sorted(reasons.items(), key=lambda kv: -kv[1])[:10])
+    out["rejection_reasons"] = dict(sorted(reasons.items(), key=lambda kv: (-kv[1], kv[0]))[:10])  # ties by name: reproducible
     return out
 
 

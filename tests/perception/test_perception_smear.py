@@ -51,9 +51,10 @@ def _segmented(scene, holder):
 
 def _judge(holder, scene, T, model_name=BRACKET, blocked=None):
     seg, segment, own_blocked = _segmented(scene, holder)
-    return smear.known_pose(holder.by_name[model_name], T, np.asarray(scene.depth, float), pb.CAMERA,
-                            pb.T_BASE_CAMERA, seg.plane, seg.noise.depth_mm, seg.noise.edge_band_px,
-                            own_blocked if blocked is None else blocked, segment.pixels)
+    frame = smear.Frame(np.asarray(scene.depth, float), pb.CAMERA, pb.T_BASE_CAMERA, seg.plane, seg.noise.depth_mm,
+                        seg.noise.edge_band_px)
+    return smear.known_pose(holder.by_name[model_name], T, frame, own_blocked if blocked is None else blocked,
+                            segment.pixels)
 
 
 def _turned(T, deg, about_part_axis=None):
