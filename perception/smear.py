@@ -61,7 +61,7 @@ CAUCHY_SIGMAS = 3.0  # robust scale: flying pixels (1 % of returns) and dropouts
 MAX_SHIFT_MM = 8.0  # a pose that wanders farther than this from its start is not the start's part
 # Acceptance, measured over the fits this path made on 200 single time-of-flight scenes each of
 # seeds 0 and 1, and 50 clutter scenes each of seeds 0-2: the fits within 1 mm / 1 deg of a true
-# pose explained 0.917-0.98 of the returns above the belt (single), 0.86-0.93 (clutter, next to
+# pose explained 0.913-0.98 of the returns above the belt (single), 0.86-0.93 (clutter, next to
 # neighbours), with 0.3-2.3 % seen through; every other fit at most 0.80, with 18 % or more seen
 # through.
 MIN_INLIER_RATIO = 0.90
