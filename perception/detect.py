@@ -428,7 +428,7 @@ AMBIGUITY_MARGIN = 0.01  # quality a pose must beat its near-symmetric twin by t
 # scenes of the chamfered plate): 3 iterations reach the 10-iteration quality within 0.003.
 TWIN_SCREEN_ITERATIONS = 3
 TWIN_SCREEN_SLACK = 0.02
-AMBIGUOUS = "ambiguous"  # how the reason of a pose not told from its twin starts
+AMBIGUOUS = verify.AMBIGUOUS
 
 
 def _disambiguate(best, segment, depth, camera, T_base_camera, params, plane, noise, blocked):
@@ -712,6 +712,14 @@ class _Work:
     carved: bool = False  # a piece carved by a near miss's silhouette is not carved again
 
 
+def _smear_frame(depth, camera, T_base_camera, seg: SceneSegmentation) -> smear.Frame | None:
+    """The frame for perception.smear, or None when its sensor does not smear tall steps enough."""
+    noise = seg.noise
+    if not smear.applies(noise.edge_band_px, noise.depth_mm > NOISY_SENSOR_MM):
+        return None
+    return smear.Frame(depth, camera, T_base_camera, seg.plane, noise.depth_mm, noise.edge_band_px)
+
+
 class _FrameMatcher:
     """Matches the segments of one frame, and what it learns from them.
 
@@ -779,18 +787,14 @@ class _FrameMatcher:
         judged by predicting the smear (perception.smear), from its best poses. Not when the
         normal path found a near-symmetric twin that explains it as well: the smear makes the
         feature that tells them apart harder to see, not easier."""
-        noise = self.seg.noise
-        if not cands or not smear.applies(noise.edge_band_px, noise.depth_mm > NOISY_SENSOR_MM):
-            return None
-        if any(c.verdict.reason.startswith(AMBIGUOUS) for c in cands):
+        frame = _smear_frame(self.depth, self.camera, self.T_base_camera, self.seg)
+        if frame is None or not cands or any(c.verdict.reason.startswith(AMBIGUOUS) for c in cands):
             return None
         t = time.perf_counter()
         ranked = sorted(cands, key=lambda c: -c.quality)
-        frame = smear.Frame(self.depth, self.camera, self.T_base_camera, self.seg.plane, noise.depth_mm,
-                            noise.edge_band_px)
         out = smear.match([(c.model, c.T_base_part) for c in ranked], frame, _others(self.labels, segment),
                           segment.pixels)
-        self.timings["smear"] = self.timings.get("smear", 0.0) + (time.perf_counter() - t) * 1e3
+        self.timings["smear"] += (time.perf_counter() - t) * 1e3
         if out is None:
             return None
         return Candidate(out.model, out.T_base_part, out.verdict, smear.SOURCE)
@@ -964,10 +968,9 @@ def verify_known_pose(
     blocked = _others(_foreground_labels(seg.segments, depth.shape), segment)
     depth = np.asarray(depth, dtype=np.float64)
     verdict = _verify(model, T_base_part, T_base_camera, depth, camera, segment, params, seg.plane, seg.noise, blocked)
-    noise = seg.noise
-    if not verdict.accepted and smear.applies(noise.edge_band_px, noise.depth_mm > NOISY_SENSOR_MM):
+    frame = _smear_frame(depth, camera, T_base_camera, seg)
+    if not verdict.accepted and frame is not None:
         # as detection does after the normal path: judged through the sensor's smear
-        frame = smear.Frame(depth, camera, T_base_camera, seg.plane, noise.depth_mm, noise.edge_band_px)
         smeared = smear.known_pose(model, T_base_part, frame, blocked, segment.pixels)
         return verdict if smeared is None else smeared
     if not verdict.accepted or not near_symmetries(model):

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from perception.types import Camera, Generator
+from perception.types import Camera, Generator, Plane
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -86,6 +86,21 @@ def pixel_directions(camera: Camera, u: np.ndarray, v: np.ndarray) -> np.ndarray
     d[:, 1] = (v.ravel() - camera.cy) / camera.fy
     d[:, 2] = 1.0
     return d
+
+
+def plane_in_camera(plane: Plane, T_base_camera: np.ndarray) -> Plane:
+    """A base-frame plane in the camera frame."""
+    return Plane(T_base_camera[:3, :3].T @ plane.normal, plane.d + float(plane.normal @ T_base_camera[:3, 3]))
+
+
+def plane_depth(plane_camera: Plane, camera: Camera, u0: int, v0: int, shape: tuple[int, int]) -> np.ndarray:
+    """(h, w) depth (mm) at which each pixel of the window from (u0, v0) meets a camera-frame plane
+    in front of the camera; inf where its ray does not."""
+    vv, uu = np.mgrid[v0 : v0 + shape[0], u0 : u0 + shape[1]]
+    n = plane_camera.normal
+    dot = n[0] * (uu - camera.cx) / camera.fx + n[1] * (vv - camera.cy) / camera.fy + n[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(dot < 0, -plane_camera.d / dot, np.inf)
 
 
 def image_directions(camera: Camera) -> np.ndarray:

@@ -25,11 +25,17 @@ import numpy as np
 from scipy import ndimage
 
 from perception.coarse import same_pose
-from perception.geometry import invert, transform_points
+from perception.geometry import (
+    invert,
+    plane_depth,
+    plane_in_camera,
+    rotation_about,
+    transform_points,
+)
 from perception.models import near_symmetries, nearest_rest_facet, rest_facet_normals
 from perception.preprocess import grown
 from perception.types import Camera, PartModel, Plane
-from perception.verify import Verdict, render_model
+from perception.verify import AMBIGUOUS, Verdict, render_model
 
 # The smear's 20-80 % rise spans 1.683 sigma of a Gaussian (2 x 0.8416): the edge band measured
 # at tall steps (preprocess.estimate_edge_band_px, one pixel plus that rise) gives the first sigma.
@@ -115,12 +121,7 @@ class _Scene:
         self.T_camera_base = invert(T_base_camera)
         sl = (slice(window.v0, window.v1), slice(window.u0, window.u1))
         self.observed = np.asarray(depth[sl], dtype=np.float64)
-        vv, uu = np.mgrid[window.v0 : window.v1, window.u0 : window.u1]
-        n = T_base_camera[:3, :3].T @ plane.normal
-        d = plane.d + float(plane.normal @ T_base_camera[:3, 3])
-        dot = n[0] * (uu - camera.cx) / camera.fx + n[1] * (vv - camera.cy) / camera.fy + n[2]
-        with np.errstate(divide="ignore"):
-            self.belt = np.where(dot < 0, -d / dot, np.inf)  # depth of the belt per pixel
+        self.belt = plane_depth(plane_in_camera(plane, T_base_camera), camera, window.u0, window.v0, window.shape)
         self.valid = np.isfinite(self.observed) & np.isfinite(self.belt)
         # another segment's pixels, and those its smear reaches, are not this part's to predict,
         # unless the model lies on them (a fragment of the same part: a bracket standing on its
@@ -141,9 +142,7 @@ class _Scene:
         """T0 shifted by (p[0], p[1]) mm across the belt and turned p[2] deg about its normal
         through `centre` (base frame)."""
         e1, e2, up = self.axes
-        a = np.radians(p[2])
-        K = np.array([[0, -up[2], up[1]], [up[2], 0, -up[0]], [-up[1], up[0], 0]])
-        R = np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+        R = rotation_about(up, np.radians(p[2]))[:3, :3]
         T = T0.copy()
         T[:3, :3] = R @ T0[:3, :3]
         T[:3, 3] = R @ (T0[:3, 3] - centre) + centre + p[0] * e1 + p[1] * e2
@@ -200,11 +199,11 @@ def _snapped(model: PartModel, T: np.ndarray, plane: Plane) -> np.ndarray:
     """The pose turned onto the rest face nearest to how it lies, and set down on the belt."""
     up = plane.normal / np.linalg.norm(plane.normal)
     facet, _ = nearest_rest_facet(model, -(T[:3, :3].T @ up))
-    a = T[:3, :3] @ rest_facet_normals(model)[facet]
-    b = -up
-    v, c = np.cross(a, b), float(np.clip(a @ b, -1.0, 1.0))
-    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    R = np.eye(3) + K + K @ K / (1.0 + c) if c > -1.0 + 1e-9 else np.eye(3)
+    a = T[:3, :3] @ rest_facet_normals(model)[facet]  # the facet's outward normal: turned to point down
+    axis = np.cross(a, -up)
+    R = np.eye(3)
+    if np.linalg.norm(axis) > 1e-12:  # (the nearest facet is never turned upside down)
+        R = rotation_about(axis, float(np.arccos(np.clip(-(a @ up), -1.0, 1.0))))[:3, :3]
     centre = transform_points(T, model.points.mean(axis=0)[None])[0]
     out = T.copy()
     out[:3, :3] = R @ T[:3, :3]
@@ -450,7 +449,7 @@ def _judged(fits, frame: Frame, segment_pixels) -> Outcome | None:
         f.T_base_part, best.T_base_part, model.symmetry_group, SAME_POSE_MM, SAME_POSE_DEG))), None)
     if not failures and rival is not None and (
             rival.scores["smear_inlier_ratio"] >= best.scores["smear_inlier_ratio"] - AMBIGUITY_MARGIN):
-        failures.append(f"ambiguous: another pose explains the smeared returns as well "
+        failures.append(f"{AMBIGUOUS}: another pose explains the smeared returns as well "
                         f"({rival.scores['smear_inlier_ratio']:.3f} vs {best.scores['smear_inlier_ratio']:.3f})")
     reason = "; ".join(failures) if failures else "ok"
     return Outcome(model, best.T_base_part, Verdict(not failures, reason, scores, rendering))

@@ -29,11 +29,12 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from perception.fine import outline_sides, silhouette_edges
-from perception.geometry import invert, project, transform_points
+from perception.geometry import invert, plane_depth, plane_in_camera, project, transform_points
 from perception.models import mesh_scene, nearest_rest_facet
 from perception.preprocess import grown
 from perception.types import Camera, EdgeObservations, ModelSpec, PartModel, Plane
 
+AMBIGUOUS = "ambiguous"  # how the reason of a pose not told from a rival (a near-symmetric twin) starts
 MIN_VISIBLE_PIXELS = 100
 # Surface normals are compared from the depth itself: a 5x5 box mean, then depth slopes over +-2
 # pixels. The same operator runs on the observed and on the rendered depth, so what it does to a
@@ -81,30 +82,20 @@ class Limits:
     normal_limit_deg: float = 10.0  # a seen normal agrees within this
 
 
-def render_model(
-    model: PartModel,
-    T_camera_part: np.ndarray,
-    camera: Camera,
-    margin_px: int = 2,
-    window: tuple[int, int, int, int] | None = None,
-) -> Rendering:
-    """Raycast the mesh at T_camera_part through the camera's pixels covering its projection, or
-    through those of a given window (u0, v0, u1, v1), end exclusive.
+def render_model(model: PartModel, T_camera_part: np.ndarray, camera: Camera, margin_px: int = 2) -> Rendering:
+    """Raycast the mesh at T_camera_part through the camera's pixels covering its projection.
 
     The window is not clipped to the image, so hits outside it measure truncation.
     """
-    if window is not None:
-        u0, v0, u1, v1 = window
-    else:
-        lo, hi = model.vertices.min(axis=0), model.vertices.max(axis=0)
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        cc = transform_points(T_camera_part, corners)
-        if np.any(cc[:, 2] <= 1.0):
-            return Rendering(0, 0, np.full((0, 0), np.inf), np.zeros((0, 0)))
-        uv = project(cc, camera)
-        limit = np.array([2 * camera.width, 2 * camera.height])
-        u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int) - margin_px, -limit)
-        u1, v1 = np.minimum(np.ceil(uv.max(axis=0)).astype(int) + margin_px + 1, limit + [camera.width, camera.height])
+    lo, hi = model.vertices.min(axis=0), model.vertices.max(axis=0)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    cc = transform_points(T_camera_part, corners)
+    if np.any(cc[:, 2] <= 1.0):
+        return Rendering(0, 0, np.full((0, 0), np.inf), np.zeros((0, 0)))
+    uv = project(cc, camera)
+    limit = np.array([2 * camera.width, 2 * camera.height])
+    u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int) - margin_px, -limit)
+    u1, v1 = np.minimum(np.ceil(uv.max(axis=0)).astype(int) + margin_px + 1, limit + [camera.width, camera.height])
     if u1 <= u0 or v1 <= v0:  # a wild hypothesis projecting far outside the image
         return Rendering(0, 0, np.full((0, 0), np.inf), np.zeros((0, 0)))
     vv, uu = np.mgrid[v0:v1, u0:u1]
@@ -187,11 +178,8 @@ def compare_depth(
     if edge_band_px > 1 and plane_camera is not None and step.any():
         # (grown: diagonal neighbours are as close to an edge)
         band = grown(step, edge_band_px - 1) & ~step
-        vv, uu = np.mgrid[rendering.v0 : rendering.v0 + h, rendering.u0 : rendering.u0 + w]
-        n = plane_camera.normal
-        dot = n[0] * (uu - camera.cx) / camera.fx + n[1] * (vv - camera.cy) / camera.fy + n[2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            belt = np.where(dot < 0, -plane_camera.d / dot, np.inf)  # depth of the belt per pixel
+        belt = plane_depth(plane_camera, camera, rendering.u0, rendering.v0, (h, w))
+        with np.errstate(invalid="ignore"):
             above_belt = observed < belt - tolerance_mm
         # the first ring goes whatever was seen there: such a sensor's edges wander by a pixel
         # (a thin flange seen end-on had 9 % of its pixels there); the outline checks, not this
@@ -494,10 +482,7 @@ def verify(
     1-sigma rotation uncertainty, judged against limits.max_rotation_sigma_deg.
     """
     T_camera_part = invert(T_base_camera) @ T_base_part
-    plane_camera = None
-    if plane is not None:
-        n_cam = T_base_camera[:3, :3].T @ plane.normal
-        plane_camera = Plane(n_cam, plane.d + float(plane.normal @ T_base_camera[:3, 3]))
+    plane_camera = None if plane is None else plane_in_camera(plane, T_base_camera)
     rendering = render_model(model, T_camera_part, camera)
     scores = compare_depth(rendering, depth, camera, limits.tolerance_mm, limits.edge_band_px, plane_camera, blocked,
                            limits.normal_limit_deg)
