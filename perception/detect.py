@@ -25,7 +25,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError
 
-from perception import carve, coarse, fine, preprocess, smear, verify
+from perception import carve, coarse, fine, preprocess, smear, sweep, verify
 from perception.geometry import canonical_pose, invert, transform_points
 from perception.models import near_symmetries
 from perception.types import (
@@ -784,17 +784,28 @@ class _FrameMatcher:
 
     def _match_smeared(self, segment: SceneSegment, cands: list[Candidate]) -> Candidate | None:
         """On a sensor that smears tall steps, a segment rejected by the normal path is fitted and
-        judged by predicting the smear (perception.smear), from its best poses. Not when the
-        normal path found a near-symmetric twin that explains it as well: the smear makes the
-        feature that tells them apart harder to see, not easier."""
+        judged by predicting the smear (perception.smear): from its best poses, then, if none
+        passes, from placements swept over the smeared heights (perception.sweep; in clutter the
+        segment may mix a part's strips with a neighbour's, or hold half of them, and no start
+        of the normal path is near it). Not when the normal path found a near-symmetric twin
+        that explains it as well: the smear makes the feature that tells them apart harder to
+        see, not easier."""
         frame = _smear_frame(self.depth, self.camera, self.T_base_camera, self.seg)
-        if frame is None or not cands or any(c.verdict.reason.startswith(AMBIGUOUS) for c in cands):
+        if frame is None or any(c.verdict.reason.startswith(AMBIGUOUS) for c in cands):
             return None
+        blocked = _others(self.labels, segment)
         t = time.perf_counter()
         ranked = sorted(cands, key=lambda c: -c.quality)
-        out = smear.match([(c.model, c.T_base_part) for c in ranked], frame, _others(self.labels, segment),
-                          segment.pixels)
+        out = smear.match([(c.model, c.T_base_part) for c in ranked], frame, blocked, segment.pixels)
         self.timings["smear"] += (time.perf_counter() - t) * 1e3
+        if out is None or not out.verdict.accepted:
+            t = time.perf_counter()
+            placed = sweep.placements(self.models, self.depth, self.camera, self.T_base_camera, self.seg.plane,
+                                      segment.pixels, smear.first_sigma_px(frame.edge_band_px))
+            swept = smear.match([(p.model, p.T_base_part) for p in placed], frame, blocked, segment.pixels)
+            if swept is not None and (out is None or swept.verdict.accepted):
+                out = swept
+            self.timings["sweep"] += (time.perf_counter() - t) * 1e3
         if out is None:
             return None
         return Candidate(out.model, out.T_base_part, out.verdict, smear.SOURCE)
@@ -934,7 +945,7 @@ def detect(
                         models)
     timings = {k: 0.0 for k in ("crop", "plane", "voxel", "outliers", "cluster", "segment", "noise")}
     timings.update(seg.timings_ms)
-    for k in ("features", "coarse", "fine", "verify", "disambiguate", "claim", "smear"):
+    for k in ("features", "coarse", "fine", "verify", "disambiguate", "claim", "smear", "sweep"):
         timings[k] = 0.0
     matcher = _FrameMatcher(seg, depth, camera, T_base_camera, models, params, timings)
     matcher.run()
