@@ -133,9 +133,12 @@ def _render_face(model: PartModel, face: int, T_base_rest: np.ndarray, T_base_ca
     top, radius = _face_top_and_radius(model, face)
     T_camera_base = invert(T_base_camera)
     centre = transform_points(T_camera_base @ T_base_rest, np.zeros((1, 3)))
-    near = float(centre[0, 2]) - top
-    half = int(np.ceil(radius * max(cam.fx, cam.fy) / max(near, 1.0))) + GROW_BINS + 1
+    near = max(float(centre[0, 2]) - top, 1.0)
     cu, cv = np.round(project(centre, cam)[0]).astype(int)
+    # the model's reach in the image at its top, plus how far perspective pushes its top away
+    # from its foot off the optical axis
+    parallax = np.hypot(cu - cam.cx, cv - cam.cy) * top / near
+    half = int(np.ceil(radius * max(cam.fx, cam.fy) / near + parallax)) + GROW_BINS + 1
     u0, v0 = cu - half, cv - half
     n = 2 * half + 1
     vv, uu = np.mgrid[v0 : v0 + n, u0 : u0 + n]
@@ -167,40 +170,49 @@ def _gaussian_transfer(shape: tuple[int, int], sigma: float) -> np.ndarray:
     return np.exp(-2.0 * np.pi**2 * sigma**2 * (kx**2 + ky**2))
 
 
-def _face_placements(model: PartModel, tpl: _Templates, view: _View, sigma_bins: float,
-                     T_base_camera: np.ndarray, plane: Plane) -> list[Placement]:
-    """The best shift of every turn of one face."""
-    K, n, _ = tpl.heights.shape
-    gh, gw = view.heights.shape
+def height_misfit(heights: np.ndarray, footprints: np.ndarray, observed: np.ndarray, segment: np.ndarray,
+                  sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """For templates (K, n, n) centred on every pixel (a, b) of an observation (h, w): the mean
+    squared difference between the observed heights and the template's, blurred by sigma, over
+    its footprint, and the share of the footprint on `segment`; both (K, h, w). Beyond the
+    observation lies the belt (height 0)."""
+    K, n, _ = heights.shape
+    gh, gw = observed.shape
     half = n // 2
-    # corners t from -half (centre on the view's first pixel) to g - half - 1 (on its last): the
-    # negative ones wrap to the array's end, which must be padding (belt, height 0)
+    # corners t from -half (centre on the first pixel) to g - half - 1 (on the last): the
+    # negative ones wrap to the array's end, which must be padding
     shape = (scipy.fft.next_fast_len(gh + half + 1), scipy.fft.next_fast_len(gw + half + 1, real=True))
-    f_o = scipy.fft.rfft2(view.heights.astype(np.float32), s=shape, workers=-1)
-    f_o2 = scipy.fft.rfft2((view.heights**2).astype(np.float32), s=shape, workers=-1)
-    f_seg = scipy.fft.rfft2(view.segment.astype(np.float32), s=shape, workers=-1)
-    transfer = _gaussian_transfer(shape, sigma_bins).astype(np.float32)
-    f_h = scipy.fft.rfft2(tpl.heights.astype(np.float32), s=shape, workers=-1) * transfer
-    f_w = scipy.fft.rfft2(tpl.footprints.astype(np.float32), s=shape, workers=-1)
+    f_o = scipy.fft.rfft2(observed.astype(np.float32), s=shape, workers=-1)
+    f_o2 = scipy.fft.rfft2((observed**2).astype(np.float32), s=shape, workers=-1)
+    f_seg = scipy.fft.rfft2(segment.astype(np.float32), s=shape, workers=-1)
+    transfer = _gaussian_transfer(shape, sigma).astype(np.float32)
+    f_h = scipy.fft.rfft2(heights.astype(np.float32), s=shape, workers=-1) * transfer
+    f_w = np.conj(scipy.fft.rfft2(footprints.astype(np.float32), s=shape, workers=-1))
     # correlation sum_x A(x) B(x + t) = irfft2(conj(F A) F B); over the footprint,
     # (O - Hb)^2 = W O^2 - 2 Hb O + Hb^2 (the blurred template lies inside its footprint)
-    f_w = np.conj(f_w)
     ssd = scipy.fft.irfft2(f_w * f_o2 - 2.0 * np.conj(f_h) * f_o, s=shape, workers=-1)
     on_segment = scipy.fft.irfft2(f_w * f_seg, s=shape, workers=-1)
     rows = np.arange(-half, gh - half) % shape[0]
     cols = np.arange(-half, gw - half) % shape[1]
-    ssd = ssd[:, rows][:, :, cols] + _energy(tpl.heights, sigma_bins)[:, None, None]
-    on_segment = on_segment[:, rows][:, :, cols]
-    area = tpl.footprints.sum(axis=(1, 2))[:, None, None]
-    mse = np.where(on_segment >= MIN_ON_SEGMENT * area, ssd / area, np.inf)
-    flat = mse.reshape(K, -1).argmin(axis=1)
+    area = footprints.sum(axis=(1, 2))[:, None, None]
+    ssd = ssd[:, rows][:, :, cols] + _energy(heights, sigma)[:, None, None]
+    return ssd / area, on_segment[:, rows][:, :, cols] / area
+
+
+def _face_placements(model: PartModel, tpl: _Templates, view: _View, sigma_bins: float,
+                     T_base_camera: np.ndarray, plane: Plane) -> list[Placement]:
+    """The best placement of every turn of one face."""
+    misfit, on_segment = height_misfit(tpl.heights, tpl.footprints, view.heights, view.segment, sigma_bins)
+    misfit = np.where(on_segment >= MIN_ON_SEGMENT, misfit, np.inf)
+    K, n, _ = tpl.heights.shape
+    flat = misfit.reshape(K, -1).argmin(axis=1)
     out = []
     for k in range(K):
-        best = float(mse[k].flat[flat[k]])
+        best = float(misfit[k].flat[flat[k]])
         if not np.isfinite(best):
             continue
-        a, b = np.unravel_index(flat[k], mse[k].shape)  # the template's centre on view pixel (a, b)
-        du, dv = view.u0 + b - half - tpl.u0, view.v0 + a - half - tpl.v0  # binned pixels
+        a, b = np.unravel_index(flat[k], misfit[k].shape)  # the template's centre on view pixel (a, b)
+        du, dv = view.u0 + b - n // 2 - tpl.u0, view.v0 + a - n // 2 - tpl.v0  # binned pixels
         T = _shifted(tpl, (du, dv), view.camera, T_base_camera, plane) @ rotation_about((0, 0, 1), tpl.thetas[k]) \
             @ model.stable_poses[tpl.face]
         out.append(Placement(model, T, best))

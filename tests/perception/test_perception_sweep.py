@@ -1,0 +1,114 @@
+"""In time-of-flight clutter a bracket on its side is two smeared strips, and the segmentation
+splits them or mixes them with a neighbour, so no pose of the normal path starts near it.
+perception.sweep finds starts in the smeared heights themselves: every rest face and turn of the
+model, rendered at the segment and blurred, matched at every shift by FFT correlation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from perception_scenes import REPO
+from scipy import ndimage
+
+from cell.config_loader import load_recipe
+from cell.vision import model_spec
+from perception import detect as D
+from perception import smear, sweep
+from perception.geometry import pose_error
+from sim_drivers import perception_bench as pb
+
+BRACKET = "l_bracket_80x50x40"
+
+
+@pytest.fixture(scope="module")
+def holder(model_cache):
+    specs = [model_spec(load_recipe(p)) for p in sorted((REPO / "configs" / "parts").glob("*.yaml"))]
+    return pb._Models(specs, model_cache)
+
+
+def test_the_misfit_by_fft_is_the_misfit_summed_at_every_shift():
+    rng = np.random.default_rng(0)
+    sigma, n = 1.2, 15
+    heights = np.zeros((2, n, n))
+    heights[:, 5:10, 4:11] = rng.uniform(10.0, 50.0, size=(2, 5, 7))  # a border of 4 sigma stays empty
+    footprints = np.ones_like(heights)
+    observed = rng.uniform(0.0, 40.0, size=(20, 17))
+    segment = rng.random(observed.shape) < 0.3
+    misfit, on_segment = sweep.height_misfit(heights, footprints, observed, segment, sigma)
+    assert misfit.shape == on_segment.shape == (2, 20, 17)
+    half = n // 2
+    padded = np.zeros((20 + n, 17 + n))  # the belt (0) beyond the observation
+    padded[half : half + 20, half : half + 17] = observed
+    seg_padded = np.zeros(padded.shape)
+    seg_padded[half : half + 20, half : half + 17] = segment
+    for k in range(2):
+        blurred = ndimage.gaussian_filter(heights[k], sigma, mode="constant", truncate=6.0)
+        for a, b in [(0, 0), (7, 3), (19, 16), (10, 0), (0, 12)]:
+            window = padded[a : a + n, b : b + n]  # the template centred on (a, b)
+            assert misfit[k, a, b] == pytest.approx(((window - blurred) ** 2).mean(), rel=1e-3)
+            assert on_segment[k, a, b] == pytest.approx(seg_padded[a : a + n, b : b + n].mean(), abs=1e-4)
+
+
+def _split_bracket_on_its_side(holder, seed: int):
+    """The first time-of-flight clutter scene of this seed where a bracket on its side is split:
+    the segment holding most of its pixels holds less than half of them (and no other bracket)."""
+    largest = max(m.diameter for m in holder.models)
+    for index in range(30):
+        scene = pb.make_scene(index, "clutter", holder, "tof", seed)
+        seg = D.segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS,
+                              pb.BELT, D.OVERSIZE_RATIO * largest, holder.models)
+        ids = scene.object_ids.ravel()
+        for truth in scene.parts:
+            if truth.name != BRACKET or abs(truth.T_base_object[2, 1]) < 0.99:
+                continue
+            own = ids == truth.object_id
+            segment = max(seg.segments, key=lambda s: int(own[s.pixels].sum()))
+            others = set(ids[segment.pixels].tolist()) - {truth.object_id}
+            if own[segment.pixels].sum() < 0.5 * own.sum() and not any(
+                    p.object_id in others and p.name == BRACKET for p in scene.parts):
+                return scene, seg, segment, truth
+    raise AssertionError(f"no split bracket on its side in 30 clutter scenes of seed {seed}")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_best_placement_of_a_split_bracket_is_near_its_pose(holder, seed):
+    scene, seg, segment, truth = _split_bracket_on_its_side(holder, seed)
+    placed = sweep.placements(holder.models, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, seg.plane, segment.pixels,
+                              smear.first_sigma_px(seg.noise.edge_band_px))
+    assert placed, "the segment stands tall enough to be swept"
+    best = placed[0]
+    assert best.model.name == BRACKET
+    t_err, r_err = pose_error(best.T_base_part, truth.T_base_object, best.model.symmetry_group)
+    # the smeared fit converges from 4 mm / 6 deg off (measured); a bin and half a turn step is
+    # 0.8 mm and 5 deg, the seed 0 clutter's best placements were 0.2-1.5 mm and 0.4-4.6 deg off
+    assert t_err < 3.0 and r_err < 6.0, (t_err, r_err)
+    # every placement lies on a rest face: on the belt, not in it
+    for p in placed:
+        lowest = seg.plane.signed_distance((p.T_base_part[:3, :3] @ p.model.vertices.T).T + p.T_base_part[:3, 3]).min()
+        assert abs(lowest) < 0.5
+
+
+def test_the_split_bracket_is_found_in_its_clutter(holder):
+    scene, _, _, truth = _split_bracket_on_its_side(holder, 0)
+    result = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS,
+                      expected_plane=pb.BELT)
+    scored = pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections], holder)
+    outcomes = {t.object_id: outcome for t, (_, outcome, _) in zip(scene.parts, scored["per_part"], strict=True)}
+    assert outcomes[truth.object_id] == "success", [r.reason for r in result.rejections]
+    assert "accepted_wrong" not in outcomes.values()
+    assert scored["false_positives"] == 0
+    assert result.timings_ms["sweep"] > 0.0, "found through the sweep"
+
+
+def test_low_segments_and_plates_are_not_swept(holder):
+    blank = holder.by_name["blank_100x100x5"]
+    scene = pb.make_scene(0, "single", holder, "tof", 0)
+    assert scene.parts[0].name == blank.name
+    largest = max(m.diameter for m in holder.models)
+    seg = D.segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT,
+                          D.OVERSIZE_RATIO * largest, holder.models)
+    (segment,) = seg.segments
+    # a 5 mm plate has no rest face tall enough, and a 5 mm segment is no bracket's top
+    assert sweep.placements([blank], scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, seg.plane, segment.pixels, 3.0) == []
+    assert sweep.placements(holder.models, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, seg.plane, segment.pixels,
+                            3.0) == []
