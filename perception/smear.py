@@ -127,8 +127,14 @@ class _Scene:
         # unless the model lies on them (a fragment of the same part: a bracket standing on its
         # flange shows the top edge of its base, 80 mm up, as a segment of its own)
         self.near_others = np.zeros_like(self.valid)
+        # what lies around the model: the belt, but on another segment's pixels what the camera
+        # saw there (a touching neighbour's smear reaches into this part's strips; predicted over
+        # the belt, a true pose next to a tall neighbour explained only 0.83-0.88 of its returns)
+        self.backdrop = self.belt.copy()
         if blocked is not None and blocked[sl].any():
             self.near_others = grown(blocked[sl], blocked_reach_px)
+            seen = blocked[sl] & self.valid
+            self.backdrop[seen] = np.minimum(self.observed[seen], self.belt[seen])
         self.noise_mm = noise_mm
         self.grid = np.zeros(self.valid.shape, dtype=bool)
         self.grid[::JACOBIAN_STRIDE, ::JACOBIAN_STRIDE] = True
@@ -149,11 +155,12 @@ class _Scene:
         return T
 
     def unblurred(self, model: PartModel, T_base_part: np.ndarray) -> np.ndarray:
-        """The depth the camera would see without smear: the model over the belt (rendered only
-        where the model projects, the rays elsewhere miss it)."""
+        """The depth the camera would see without smear: the model over its backdrop (rendered
+        only where the model projects, the rays elsewhere miss it). The model's pixels are those
+        where this differs from the backdrop (model_pixels)."""
         w = self.window
         r = render_model(model, self.T_camera_base @ T_base_part, self.camera)
-        sharp = self.belt.copy()
+        sharp = self.backdrop.copy()
         if not r.depth.size:
             return sharp
         h, wd = r.depth.shape
@@ -161,8 +168,14 @@ class _Scene:
         a1, b1 = min(r.v0 + h, w.v1), min(r.u0 + wd, w.u1)
         if a1 > a0 and b1 > b0:
             sl = (slice(a0 - w.v0, a1 - w.v0), slice(b0 - w.u0, b1 - w.u0))
-            sharp[sl] = np.fmin(r.depth[a0 - r.v0 : a1 - r.v0, b0 - r.u0 : b1 - r.u0], sharp[sl])
+            model_depth = r.depth[a0 - r.v0 : a1 - r.v0, b0 - r.u0 : b1 - r.u0]
+            hit = model_depth < self.belt[sl]  # (a miss is inf)
+            sharp[sl][hit] = model_depth[hit]
         return sharp
+
+    def model_pixels(self, sharp: np.ndarray) -> np.ndarray:
+        """Where the model lies in a rendering of unblurred's."""
+        return sharp != self.backdrop
 
     def image_motion(self, predicted: np.ndarray, centre: np.ndarray, where: np.ndarray) -> np.ndarray:
         """(3, N, 2): how the surface seen at the window pixels `where` (bool, window shape) moves
@@ -188,7 +201,7 @@ class _Scene:
 
     def compared(self, sharp: np.ndarray) -> np.ndarray:
         """The returns this part's prediction is compared with, the model as in `sharp`."""
-        return self.valid & (~self.near_others | (sharp < self.belt - 1e-6))
+        return self.valid & (~self.near_others | self.model_pixels(sharp))
 
     @staticmethod
     def blurred(sharp: np.ndarray, sigma_px: float) -> np.ndarray:
@@ -215,7 +228,8 @@ def _snapped(model: PartModel, T: np.ndarray, plane: Plane) -> np.ndarray:
 
 def tall_pixels(model: PartModel, T_base_part: np.ndarray, scene: _Scene) -> int:
     """How many of the model's rendered pixels lie at least TALL_MM above the belt (along the ray)."""
-    return int(((scene.belt - scene.unblurred(model, T_base_part)) > TALL_MM).sum())
+    sharp = scene.unblurred(model, T_base_part)
+    return int((((scene.belt - sharp) > TALL_MM) & scene.model_pixels(sharp)).sum())
 
 
 def _cauchy_weights(r: np.ndarray, scale: float) -> np.ndarray:
@@ -300,11 +314,15 @@ def fit(
 def _scores(scene: _Scene, sharp: np.ndarray, predicted: np.ndarray, sigma_px: float) -> dict[str, float]:
     """Agreement over the returns above the belt, in the prediction or observed, that the part's
     prediction is compared with (_Scene.compared: where the model lies, another segment's pixels
-    count too, or a pose whose body lay on a neighbour's would go unchecked there)."""
+    count too, or a pose whose body lay on a neighbour's would go unchecked there). Except where
+    another segment is seen in front of the prediction: the neighbour hides the part there (off
+    the optical axis a bracket's 50 mm strip stands in front of the next one's), which says
+    nothing against the pose; seen behind it, the pose claims material the camera saw through."""
     tol = CAUCHY_SIGMAS * scene.noise_mm
     with np.errstate(invalid="ignore"):
         above = ((scene.belt - predicted) > tol) | ((scene.belt - scene.observed) > tol)
-    judged = above & scene.compared(sharp)
+        hidden = scene.near_others & (scene.observed < predicted - tol)
+    judged = above & scene.compared(sharp) & ~hidden
     r = (scene.observed - predicted)[judged]
     inl = np.abs(r) <= tol
     n = len(r)

@@ -154,6 +154,7 @@ def test_a_tall_distractor_is_not_accepted_through_the_smear(holder, extents):
     assert result.detections == []
     assert result.rejections and all(r.reason for r in result.rejections)
     assert result.timings_ms["smear"] > 0.0, "the smear path judged it too"
+    assert result.timings_ms["sweep"] > 0.0, "from the sweep's placements too"
 
 
 def test_two_brackets_side_by_side_are_both_found(holder):
@@ -174,3 +175,36 @@ def test_two_brackets_side_by_side_are_both_found(holder):
         d = min(result.detections, key=lambda d: np.linalg.norm(d.T_base_part[:3, 3] - T[:3, 3]))
         assert d.part_name == model.name and "smear_sigma_px" in d.scores
         assert np.linalg.norm(d.T_base_part[:3, 3] - T[:3, 3]) < 0.5
+
+
+def test_a_bracket_hidden_in_part_by_its_neighbour_is_judged_by_what_shows(holder):
+    """Off the optical axis a bracket's 50 mm strip stands in front of the next bracket's in the
+    image (time-of-flight clutter, seed 0, scene 40: brackets 5 and 6 on their sides, touching).
+    Where the neighbour is seen in front of the prediction it hides the part: that is no evidence
+    against the pose (counted, the true poses explained 0.83-0.87 of their returns). Poses a
+    millimetre or two degrees off still fail."""
+    scene = pb.make_scene(40, "clutter", holder, "tof", 0)
+    largest = max(m.diameter for m in holder.models)
+    seg = D.segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT,
+                          D.OVERSIZE_RATIO * largest, holder.models)
+    frame = smear.Frame(np.asarray(scene.depth, float), pb.CAMERA, pb.T_BASE_CAMERA, seg.plane, seg.noise.depth_mm,
+                        seg.noise.edge_band_px)
+    labels = D._foreground_labels(seg.segments, scene.depth.shape)
+    ids = scene.object_ids.ravel()
+    model = holder.by_name[BRACKET]
+    for object_id in (5, 6):
+        (truth,) = [t for t in scene.parts if t.object_id == object_id]
+        assert truth.name == BRACKET and abs(truth.T_base_object[2, 1]) > 0.99, "precondition: on its side"
+        segment = max(seg.segments, key=lambda s: int((ids[s.pixels] == object_id).sum()))
+        blocked = D._others(labels, segment)
+
+        def judged(T, segment=segment, blocked=blocked):
+            return smear.known_pose(model, T, frame, blocked, segment.pixels)
+
+        T = truth.T_base_object
+        verdict = judged(T)
+        assert verdict is not None and verdict.accepted, verdict and verdict.reason
+        for what, Tw in {"1 mm along x": _shifted(T, 1.0, 0.0), "1 mm along y": _shifted(T, 0.0, 1.0),
+                         "turned 2 deg": _turned(T, 2.0)}.items():
+            wrong = judged(Tw)
+            assert wrong is not None and not wrong.accepted, (object_id, what)
