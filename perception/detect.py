@@ -728,7 +728,9 @@ class _FrameMatcher:
     - accepted: the part claims its silhouette; what of the segment it leaves is matched again;
     - rejected: it is cut in the image at ever deeper erosions, and the pieces are matched; a
       segment that does not cut is tried joined with a nearby fragment, then carved by the
-      silhouette of its best pose if that pose explains most of it;
+      silhouette of its best pose if that pose explains most of it; on a sensor that smears
+      tall steps it is then fitted through the smear (perception.smear, from its best poses or
+      perception.sweep's), and carved at that fit if the fit sees through nowhere;
     - mostly claimed by an accepted part: a fragment of it, dropped.
     """
 
@@ -779,6 +781,10 @@ class _FrameMatcher:
                 cands = [*cands, smeared]
                 if smeared.verdict.accepted:
                     return self._accept_rest(segment, smeared, ms, segment.pixels)
+                if not work.carved:
+                    rest = self._carve_by_smeared(segment, smeared, ms)
+                    if rest is not None:
+                        return rest
         self.rejected.append((segment, cands, ms))
         return []
 
@@ -914,6 +920,36 @@ class _FrameMatcher:
                 return [_Work(b, len(SPLIT_ERODE_PX), carved=True) for b in self._build([rest], segment.pixels)]
         self.labels.ravel()[segment.pixels] = saved
         return None
+
+    def _carve_by_smeared(self, segment: SceneSegment, smeared: Candidate, ms: dict) -> list[_Work] | None:
+        """A smeared fit that sees through nowhere but leaves returns of its segment unexplained:
+        the segment may hold a neighbour's top beside the part (time-of-flight clutter: a
+        bracket's strip segmented together with a distractor's). The pixels within the fit's
+        silhouette, grown by the claim margin, are judged again through the smear as a segment
+        of their own, the rest as another segment (whose smear the fit leaves out, as any other
+        segment's, where the model does not lie: grown by the smear's reach instead, the piece
+        kept the touching distractor's edge, and a true pose explained 0.88 of it). Kept only
+        if the part is accepted there; returns None otherwise, else the work of what it leaves
+        of the segment."""
+        scores = smeared.verdict.scores
+        if smeared.verdict.rendering is None or scores.get("smear_see_through", 1.0) > smear.MAX_SEE_THROUGH:
+            return None
+        reach = self.reach_px
+        inside = _silhouette_mask(smeared.verdict.rendering, self.claimed.shape, reach).ravel()[segment.pixels]
+        min_pixels = self.params.min_cluster_points
+        if (~inside).sum() < min_pixels or inside.sum() < min_pixels:
+            return None  # nothing beyond the part's reach to leave out, or the part misses it
+        saved = self.labels.ravel()[segment.pixels].copy()
+        built = self._build([segment.pixels[inside]], segment.pixels)
+        found = self._match_smeared(built[0], [smeared]) if built else None
+        if found is None or not found.verdict.accepted:
+            self.labels.ravel()[segment.pixels] = saved
+            return None
+        self._accept(built[0], found, ms)
+        rest = segment.pixels[~inside & ~self.claimed.ravel()[segment.pixels]]
+        if len(rest) < min_pixels:
+            return []
+        return [_Work(b, len(SPLIT_ERODE_PX), carved=True) for b in self._build([rest], segment.pixels)]
 
     def _explains_both(self, best: Candidate, a: SceneSegment, b: SceneSegment) -> bool:
         """Are both fragments mostly this part? A pose that verifies on the union while one of

@@ -69,7 +69,9 @@ MAX_SHIFT_MM = 8.0  # a pose that wanders farther than this from its start is no
 # seeds 0 and 1, and 50 clutter scenes each of seeds 0-2: the fits within 1 mm / 1 deg of a true
 # pose explained 0.913-0.98 of the returns above the belt (single), 0.86-0.93 (clutter, next to
 # neighbours), with 0.3-2.3 % seen through; every other fit at most 0.80, with 18 % or more seen
-# through.
+# through. (Measured before a neighbour seen in front of the prediction was left out, see _scores:
+# that only drops returns where another segment hides the part, which raised two true poses
+# next to a neighbour from 0.83 and 0.88 to above the limit.)
 MIN_INLIER_RATIO = 0.90
 MAX_SEE_THROUGH = 0.02
 MAX_RMSE_SIGMAS = 1.5  # inlier rmse over the depth noise (true poses: 1.16-1.23)

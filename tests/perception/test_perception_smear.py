@@ -208,3 +208,21 @@ def test_a_bracket_hidden_in_part_by_its_neighbour_is_judged_by_what_shows(holde
                          "turned 2 deg": _turned(T, 2.0)}.items():
             wrong = judged(Tw)
             assert wrong is not None and not wrong.accepted, (object_id, what)
+
+
+def test_a_bracket_segmented_with_a_distractor_is_carved_out_at_its_smeared_fit(holder):
+    """Time-of-flight clutter, seed 0, scene 25: bracket 2 lies on its side against a distractor,
+    and one segment holds both its strips and the distractor's top (about 4300 of its pixels
+    against the bracket's 2400). Its smeared fit sees through nowhere but leaves the distractor
+    unexplained; carved at the fit's silhouette, the bracket is accepted and the distractor is
+    not."""
+    scene = pb.make_scene(25, "clutter", holder, "tof", 0)
+    (truth,) = [t for t in scene.parts if t.object_id == 2]
+    assert truth.name == BRACKET and abs(truth.T_base_object[2, 1]) > 0.99, "precondition: on its side"
+    result = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS,
+                      expected_plane=pb.BELT)
+    scored = pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections], holder)
+    outcomes = {t.object_id: outcome for t, (_, outcome, _) in zip(scene.parts, scored["per_part"], strict=True)}
+    assert outcomes[truth.object_id] == "success", [r.reason for r in result.rejections]
+    assert "accepted_wrong" not in outcomes.values()
+    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
