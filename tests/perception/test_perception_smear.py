@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from perception_scenes import REPO, box_object
+from perception_scenes import REPO, bench_outcomes, box_object
 
 from cell.config_loader import load_recipe
 from cell.vision import model_spec
@@ -219,10 +219,7 @@ def test_a_bracket_segmented_with_a_distractor_is_carved_out_at_its_smeared_fit(
     scene = pb.make_scene(25, "clutter", holder, "tof", 0)
     (truth,) = [t for t in scene.parts if t.object_id == 2]
     assert truth.name == BRACKET and abs(truth.T_base_object[2, 1]) > 0.99, "precondition: on its side"
-    result = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS,
-                      expected_plane=pb.BELT)
-    scored = pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections], holder)
-    outcomes = {t.object_id: outcome for t, (_, outcome, _) in zip(scene.parts, scored["per_part"], strict=True)}
+    result, scored, outcomes = bench_outcomes(scene, holder)
     assert outcomes[truth.object_id] == "success", [r.reason for r in result.rejections]
     assert "accepted_wrong" not in outcomes.values()
     assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from perception_scenes import REPO
+from perception_scenes import REPO, bench_outcomes
 from scipy import ndimage
 
 from cell.config_loader import load_recipe
@@ -90,10 +90,7 @@ def test_the_best_placement_of_a_split_bracket_is_near_its_pose(holder, seed):
 
 def test_the_split_bracket_is_found_in_its_clutter(holder):
     scene, _, _, truth = _split_bracket_on_its_side(holder, 0)
-    result = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS,
-                      expected_plane=pb.BELT)
-    scored = pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections], holder)
-    outcomes = {t.object_id: outcome for t, (_, outcome, _) in zip(scene.parts, scored["per_part"], strict=True)}
+    result, scored, outcomes = bench_outcomes(scene, holder)
     assert outcomes[truth.object_id] == "success", [r.reason for r in result.rejections]
     assert "accepted_wrong" not in outcomes.values()
     assert scored["false_positives"] == 0
