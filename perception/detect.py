@@ -934,8 +934,7 @@ class _FrameMatcher:
         scores = smeared.verdict.scores
         if smeared.verdict.rendering is None or scores.get("smear_see_through", 1.0) > smear.MAX_SEE_THROUGH:
             return None
-        reach = self.reach_px
-        inside = _silhouette_mask(smeared.verdict.rendering, self.claimed.shape, reach).ravel()[segment.pixels]
+        inside = _silhouette_mask(smeared.verdict.rendering, self.claimed.shape, self.reach_px).ravel()[segment.pixels]
         min_pixels = self.params.min_cluster_points
         if (~inside).sum() < min_pixels or inside.sum() < min_pixels:
             return None  # nothing beyond the part's reach to leave out, or the part misses it

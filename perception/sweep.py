@@ -32,6 +32,7 @@ from scipy import ndimage
 from perception.coarse import plane_frame, same_pose
 from perception.geometry import (
     invert,
+    pixel_directions,
     plane_depth,
     plane_in_camera,
     project,
@@ -68,13 +69,12 @@ def binned_camera(camera: Camera, k: int = BIN) -> Camera:
 
 @dataclass(frozen=True, eq=False)
 class _View:
-    """The binned heights above the belt in a window of the binned image, and the belt's depth."""
+    """The binned heights above the belt in a window of the binned image."""
 
     camera: Camera  # binned
     u0: int
     v0: int
     heights: np.ndarray  # mm above the belt along the ray (belt depth minus depth)
-    belt: np.ndarray  # depth of the belt per binned pixel
     segment: np.ndarray  # bool: blocks holding one of the segment's pixels
 
 
@@ -99,8 +99,7 @@ def _view(depth, camera: Camera, T_base_camera, plane: Plane, segment_pixels, gr
     segment = np.zeros(heights.shape, dtype=bool)
     inside = (v // BIN >= V0) & (v // BIN < V1) & (u // BIN >= U0) & (u // BIN < U1)
     segment[v[inside] // BIN - V0, u[inside] // BIN - U0] = True
-    belt = plane_depth(plane_in_camera(plane, T_base_camera), cam, U0, V0, heights.shape)
-    return _View(cam, U0, V0, heights, belt, segment)
+    return _View(cam, U0, V0, heights, segment)
 
 
 @dataclass(frozen=True, eq=False)
@@ -142,7 +141,7 @@ def _render_face(model: PartModel, face: int, T_base_rest: np.ndarray, T_base_ca
     u0, v0 = cu - half, cv - half
     n = 2 * half + 1
     vv, uu = np.mgrid[v0 : v0 + n, u0 : u0 + n]
-    d_cam = np.stack([(uu.ravel() - cam.cx) / cam.fx, (vv.ravel() - cam.cy) / cam.fy, np.ones(uu.size)], axis=1)
+    d_cam = pixel_directions(cam, uu, vv)
     thetas = np.radians(np.arange(0.0, 360.0, YAW_STEP_DEG))
     rays = np.empty((len(thetas), len(d_cam), 6), dtype=np.float32)
     for k, theta in enumerate(thetas):
@@ -153,12 +152,13 @@ def _render_face(model: PartModel, face: int, T_base_rest: np.ndarray, T_base_ca
     belt = plane_depth(plane_in_camera(plane, T_base_camera), cam, u0, v0, (n, n))
     t = t.reshape(len(thetas), n, n)
     hit = np.isfinite(t)
-    heights = np.where(hit, belt[None] - np.where(hit, t, 0.0), 0.0)
+    t = np.where(hit, t, 0.0)
+    heights = np.where(hit, belt[None] - t, 0.0)
     structure = np.ones((1, 2 * GROW_BINS + 1, 2 * GROW_BINS + 1), dtype=bool)
     footprints = ndimage.binary_dilation(hit, structure=structure).astype(np.float64)
     # the heights that dominate the correlation are what the shift found moves: their mean point
     w = heights**2
-    depth_anchor = float((np.where(hit, t, 0.0) * w).sum() / max(w.sum(), 1e-9))
+    depth_anchor = float((t * w).sum() / max(w.sum(), 1e-9))
     anchor = np.array([(cu - cam.cx) / cam.fx, (cv - cam.cy) / cam.fy, 1.0]) * depth_anchor
     return _Templates(face, thetas, heights, footprints, int(u0), int(v0), T_base_rest, anchor)
 
@@ -259,8 +259,7 @@ def placements(
     if not faces or len(segment_pixels) < 10:
         return []
     shown = _shown_height(depth, camera, T_base_camera, plane, segment_pixels)
-    faces = [(m, f) for m, f in faces
-             if MIN_HEIGHT_SHARE * _face_top_and_radius(m, f)[0] <= shown <= _face_top_and_radius(m, f)[0] + HEIGHT_SLACK_MM]
+    faces = [(m, f) for m, f in faces if _could_show(_face_top_and_radius(m, f)[0], shown)]
     if not faces:
         return []
     cam = binned_camera(camera)
@@ -287,12 +286,16 @@ def placements(
     return out
 
 
+def _could_show(top_mm: float, shown_mm: float) -> bool:
+    return MIN_HEIGHT_SHARE * top_mm <= shown_mm <= top_mm + HEIGHT_SLACK_MM
+
+
 def _shown_height(depth, camera, T_base_camera, plane, segment_pixels) -> float:
     """How high the segment stands: the 98th percentile of its returns' heights above the belt."""
     v, u = np.divmod(segment_pixels, camera.width)
     z = np.asarray(depth, dtype=np.float64)[v, u]
     ok = np.isfinite(z)
-    pc = np.stack([(u[ok] - camera.cx) / camera.fx * z[ok], (v[ok] - camera.cy) / camera.fy * z[ok], z[ok]], axis=1)
+    pc = pixel_directions(camera, u[ok], v[ok]) * z[ok, None]
     if not len(pc):
         return 0.0
     return float(np.percentile(plane.signed_distance(transform_points(T_base_camera, pc)), 98))
@@ -300,7 +303,7 @@ def _shown_height(depth, camera, T_base_camera, plane, segment_pixels) -> float:
 
 def _on_belt(uv: np.ndarray, camera: Camera, T_base_camera, plane: Plane) -> np.ndarray:
     """Where the ray through image point uv meets the belt (base frame)."""
-    d = T_base_camera[:3, :3] @ np.array([(uv[0] - camera.cx) / camera.fx, (uv[1] - camera.cy) / camera.fy, 1.0])
+    d = T_base_camera[:3, :3] @ pixel_directions(camera, uv[:1], uv[1:])[0]
     o = T_base_camera[:3, 3]
     s = -(plane.normal @ o + plane.d) / (plane.normal @ d)
     return o + s * d
