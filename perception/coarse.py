@@ -88,15 +88,40 @@ class _HeightRaster:
         # the lowest top in the neighbourhood too: a lookup passes if it lies between them
         low = np.where(np.isfinite(top), top, np.inf)
         self.low = -ndimage.maximum_filter(-low, size=3, mode="constant", cval=-np.inf)
+        # Lookups read flat copies with one sentinel cell all round (a top below everything, a low
+        # above it): a point off the raster is clipped onto a sentinel and misses, so the yaw
+        # search, which makes ~30k lookups a placement, needs no bounds test (~2x faster).
+        self._padded_width = self.top.shape[1] + 2
+        self._windows: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
-    def hits(self, xyz: np.ndarray, gate_z: float) -> np.ndarray:
-        """(..., 3) query points -> bool: a surface of the raster is within reach of each."""
-        ij = np.floor((xyz[..., :2] - self.origin) / self.cell).astype(np.int64)
-        inside = (ij[..., 0] >= 0) & (ij[..., 0] < self.top.shape[0]) & (ij[..., 1] >= 0) & (ij[..., 1] < self.top.shape[1])
-        i = np.where(inside, ij[..., 0], 0)
-        j = np.where(inside, ij[..., 1], 0)
-        z = xyz[..., 2]
-        return inside & (z <= self.top[i, j] + gate_z) & (z >= self.low[i, j] - gate_z)
+    def _window(self, gate_z: float) -> tuple[np.ndarray, np.ndarray]:
+        """Flat, padded (highest, lowest) height a point may have in each cell to hit it."""
+        if gate_z not in self._windows:
+            self._windows[gate_z] = (
+                np.pad(self.top + gate_z, 1, constant_values=-np.inf).ravel(),
+                np.pad(self.low - gate_z, 1, constant_values=np.inf).ravel(),
+            )
+        return self._windows[gate_z]
+
+    def _padded_index(self, coordinate: np.ndarray, axis: int) -> np.ndarray:
+        v = (coordinate - self.origin[axis]) / self.cell
+        np.floor(v, out=v)
+        v += 1.0
+        np.clip(v, 0.0, self.top.shape[axis] + 1, out=v)
+        return v.astype(np.intp)
+
+    def hit_share(self, points: np.ndarray, thetas: np.ndarray, centre_from: np.ndarray,
+                  centre_to: np.ndarray, gate_z: float) -> np.ndarray:
+        """(K,) share of `points` that land on a surface of the raster when turned about z by each
+        theta with centre_from moved onto centre_to."""
+        c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+        x = points[:, 0] - centre_from[0]
+        y = points[:, 1] - centre_from[1]
+        cell = self._padded_index(c * x - s * y + centre_to[0], 0) * self._padded_width
+        cell += self._padded_index(s * x + c * y + centre_to[1], 1)
+        highest, lowest = self._window(gate_z)
+        z = points[:, 2]
+        return ((z <= highest[cell]) & (z >= lowest[cell])).mean(axis=1)
 
 
 def _rot_z(theta: np.ndarray) -> np.ndarray:
@@ -106,23 +131,11 @@ def _rot_z(theta: np.ndarray) -> np.ndarray:
     return R
 
 
-def _rotated(points: np.ndarray, thetas: np.ndarray, centre_from: np.ndarray, centre_to: np.ndarray) -> np.ndarray:
-    """(K, N, 3): the points turned about z by each theta, centre_from moved onto centre_to."""
-    c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
-    x = points[:, 0] - centre_from[0]
-    y = points[:, 1] - centre_from[1]
-    out = np.empty((len(thetas), len(points), 3))
-    out[..., 0] = c * x - s * y + centre_to[0]
-    out[..., 1] = s * x + c * y + centre_to[1]
-    out[..., 2] = points[:, 2]
-    return out
-
-
 def _f1(P: np.ndarray, M: np.ndarray, scene: _HeightRaster, template: _HeightRaster,
         thetas: np.ndarray, cP: np.ndarray, cM: np.ndarray, gate_z: float) -> np.ndarray:
     """F1 of segment-on-template and template-on-segment for the placements at each yaw."""
-    a = template.hits(_rotated(P, -thetas, cP, cM), gate_z).mean(axis=1)
-    b = scene.hits(_rotated(M, thetas, cM, cP), gate_z).mean(axis=1)
+    a = template.hit_share(P, -thetas, cP, cM, gate_z)
+    b = scene.hit_share(M, thetas, cM, cP, gate_z)
     return 2 * a * b / np.maximum(a + b, 1e-9)
 
 
@@ -132,6 +145,21 @@ YAW_GRID_POINTS = 400  # points per side scored on the full yaw grid
 def _sparse(points: np.ndarray) -> np.ndarray:
     step = max(1, len(points) // YAW_GRID_POINTS)
     return points[::step]
+
+
+def _templates(model: PartModel, cell: float) -> list[tuple[_HeightRaster, np.ndarray, np.ndarray] | None]:
+    """Per rest template (None if empty): its top-height raster, one point per coarse voxel and its
+    xy centre; built once per model (they took ~7 ms of every segment's yaw search)."""
+    key = ("yaw_templates", cell)
+    cached = model.runtime.get(key)
+    if cached is None:
+        cached = [
+            None if len(M_all) == 0 else
+            (_HeightRaster(M_all, cell), M_all[one_per_voxel(M_all, model.spec.coarse_voxel_mm)], M_all[:, :2].mean(axis=0))
+            for M_all in model.rest_templates
+        ]
+        model.runtime[key] = cached
+    return cached
 
 
 def yaw_hypotheses(
@@ -160,17 +188,14 @@ def yaw_hypotheses(
     thetas = np.radians(np.arange(0.0, 360.0, step_deg))
     fine_offsets = np.radians(np.linspace(-step_deg / 2, step_deg / 2, 11))
     peaks_all: list[tuple[float, float, int]] = []
-    rasters = []
-    for s, M_all in enumerate(model.rest_templates):
-        if len(M_all) == 0:
-            rasters.append(None)
+    rasters = _templates(model, cell)
+    P_sparse = _sparse(P)
+    for s, entry in enumerate(rasters):
+        if entry is None:
             continue
-        cM = M_all[:, :2].mean(axis=0)
-        template = _HeightRaster(M_all, cell)
-        M = M_all[one_per_voxel(M_all, model.spec.coarse_voxel_mm)]
-        rasters.append((template, M, cM))
+        template, M, cM = entry
         # the full yaw grid on a sparse subset finds the peaks; the local grid below uses all
-        f1 = _f1(_sparse(P), _sparse(M), scene, template, thetas, cP, cM, gate_mm)
+        f1 = _f1(P_sparse, _sparse(M), scene, template, thetas, cP, cM, gate_mm)
         # circular local maxima: one hypothesis per peak, not a plateau of neighbours
         peaks = np.flatnonzero((f1 >= np.roll(f1, 1)) & (f1 > np.roll(f1, -1)))
         peaks_all += [(float(f1[k]), float(thetas[k]), s) for k in peaks]
@@ -185,8 +210,7 @@ def yaw_hypotheses(
     found.sort(key=lambda x: -x[0])
     out = []
     for score, theta, s in found[:count]:
-        M_all = model.rest_templates[s]
-        cM = M_all[:, :2].mean(axis=0)
+        cM = rasters[s][2]
         Rz = _rot_z(np.array([theta]))[0]
         T_plane_rest = np.eye(4)
         T_plane_rest[:3, :3] = Rz

@@ -133,7 +133,13 @@ def _robust_scale(r: np.ndarray, floor: float) -> float:
 
 
 def _accumulate(q: np.ndarray, n: np.ndarray, r: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    J = np.hstack([np.cross(q, n), n])  # d r / d (omega, tau) for q' = q + omega x q + tau
+    # d r / d (omega, tau) for q' = q + omega x q + tau: (q x n, n), the cross product written out
+    # into J (np.cross and np.hstack cost a fifth more, on every iteration of every fit)
+    J = np.empty((len(q), 6))
+    J[:, 0] = q[:, 1] * n[:, 2] - q[:, 2] * n[:, 1]
+    J[:, 1] = q[:, 2] * n[:, 0] - q[:, 0] * n[:, 2]
+    J[:, 2] = q[:, 0] * n[:, 1] - q[:, 1] * n[:, 0]
+    J[:, 3:] = n
     Jw = J * w[:, None]
     return Jw.T @ J, Jw.T @ r
 

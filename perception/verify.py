@@ -109,8 +109,9 @@ def render_model(model: PartModel, T_camera_part: np.ndarray, camera: Camera, ma
     hit = mesh_scene(model).cast_rays(o3d.core.Tensor(rays))
     t = hit["t_hit"].numpy().astype(np.float64)
     nrm = hit["primitive_normals"].numpy().astype(np.float64)
-    dn = np.linalg.norm(rays[:, 3:].astype(np.float64), axis=1)
-    cos_inc = np.abs(np.einsum("ij,ij->i", nrm, rays[:, 3:].astype(np.float64))) / dn
+    directions = rays[:, 3:].astype(np.float64)
+    dn = np.linalg.norm(directions, axis=1)
+    cos_inc = np.abs(np.einsum("ij,ij->i", nrm, directions)) / dn
     cos_inc[~np.isfinite(t)] = 0.0
     shape = (v1 - v0, u1 - u0)
     return Rendering(int(u0), int(v0), t.reshape(shape), cos_inc.reshape(shape))
