@@ -40,7 +40,7 @@ class SceneFeatures:
 class Hypothesis:
     T_base_part: np.ndarray
     score: float  # source-specific, higher is better
-    source: str  # "yaw" or "ransac"
+    source: str  # "yaw", "ransac" or "sweep"
 
 
 def _cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:

@@ -481,6 +481,7 @@ def match_segment(
     plane: Plane,
     noise: SensorNoise | None = None,
     foreground_labels: np.ndarray | None = None,
+    starts: Sequence[tuple[PartModel, coarse.Hypothesis]] | None = None,
 ) -> tuple[Candidate | None, list[Candidate], dict[str, float]]:
     """Best verified candidate over all models (or None), every verified candidate, and timings.
 
@@ -489,6 +490,8 @@ def match_segment(
     not catch, and matching it would only cost time.
     foreground_labels: (H, W) int image, segment index + 1 on every segment's foreground pixels
     (0 elsewhere); the other segments' pixels are where this one's outline cannot show.
+    starts: coarse poses found elsewhere (perception.sweep's), refined and verified instead of the
+    yaw search's and RANSAC's.
     """
     timer = _Timer()
     cam_pos = T_base_camera[:3, 3]
@@ -511,7 +514,7 @@ def match_segment(
             features[v] = coarse.scene_features(segment.points, cam_pos, v)
         return features[v]
 
-    use_yaw = params.coarse_strategy != "ransac"
+    use_yaw = params.coarse_strategy != "ransac" and starts is None
     yaw = {
         m.name: coarse.yaw_hypotheses(segment.points, m, plane, params.yaw_step_deg, params.yaw_hypotheses)
         if use_yaw
@@ -564,11 +567,14 @@ def match_segment(
             if verdict.accepted and cand.quality >= params.early_accept_quality:
                 return
 
+    if starts is not None:
+        for m in models:
+            try_hypotheses(m, [h for sm, h in starts if sm is m], QUICK_GATES)
     # cheap screen: a model whose top view explains the segment much worse than the best is skipped
     screened = [m for m in models if yaw[m.name] and yaw[m.name][0].score >= params.screen_ratio * best_f1]
     for m in screened:
         try_hypotheses(m, yaw[m.name], QUICK_GATES)
-    if params.coarse_strategy != "auto" or not any(c.verdict.accepted for c in candidates):
+    if starts is None and (params.coarse_strategy != "auto" or not any(c.verdict.accepted for c in candidates)):
         for m in models:
             if m not in screened:
                 try_hypotheses(m, yaw[m.name], QUICK_GATES)
@@ -730,7 +736,8 @@ class _FrameMatcher:
       segment that does not cut is tried joined with a nearby fragment, then carved by the
       silhouette of its best pose if that pose explains most of it; on a sensor that smears
       tall steps it is then fitted through the smear (perception.smear, from its best poses or
-      perception.sweep's), and carved at that fit if the fit sees through nowhere;
+      perception.sweep's, which are first refined and verified as the normal path's are), and
+      carved at that fit if the fit sees through nowhere;
     - mostly claimed by an accepted part: a fragment of it, dropped.
     """
 
@@ -808,6 +815,17 @@ class _FrameMatcher:
             t = time.perf_counter()
             placed = sweep.placements(self.models, self.depth, self.camera, self.T_base_camera, self.seg.plane,
                                       segment.pixels, smear.first_sigma_px(frame.edge_band_px))
+            self.timings["sweep"] += (time.perf_counter() - t) * 1e3
+            # Where the part shows more than thin strips, a placement is a start for the normal fit
+            # and its verification too: in a segment of two touching brackets, each tilted on the
+            # hull face across its flanges, the yaw search centres both on the pair, and the
+            # smeared fit counts the other's returns against either (0.18 explained); from the
+            # sweep's placement the normal fit came within 0.3 mm.
+            sharp, _, _ = self._match_segment(segment, [(p.model, coarse.Hypothesis(p.T_base_part, -p.mse, sweep.SOURCE))
+                                                        for p in placed])
+            if sharp is not None:
+                return sharp
+            t = time.perf_counter()
             swept = smear.match([(p.model, p.T_base_part) for p in placed], frame, blocked, segment.pixels)
             if swept is not None and (out is None or swept.verdict.accepted):
                 out = swept
@@ -816,10 +834,10 @@ class _FrameMatcher:
             return None
         return Candidate(out.model, out.T_base_part, out.verdict, smear.SOURCE)
 
-    def _match_segment(self, segment: SceneSegment):
+    def _match_segment(self, segment: SceneSegment, starts=None):
         best, cands, ms = match_segment(
             segment, self.depth, self.camera, self.T_base_camera, self.models, self.params, self.seg.plane,
-            self.seg.noise, self.labels,
+            self.seg.noise, self.labels, starts,
         )
         for k, v in ms.items():
             if k in self.timings:

@@ -13,9 +13,10 @@ about half the time). So the poses are searched where segmentation does not matt
   the smear is: a mixed pixel's return lies along its ray, so on the belt the blur would be
   stretched and pushed outward with the height, up to 8 mm at 100 mm off the axis);
 - a template's squared height difference over its footprint is computed at every shift at once,
-  as FFT correlations (the sum over the footprint of O^2, minus twice the template's correlation
-  with O, plus the template's energy);
-- the best placements whose footprint lies on the segment become starts for perception.smear.
+  as FFT correlations (the sum over the footprint of O^2, minus twice the correlation of the
+  template within its footprint with O, plus that part's energy);
+- the best placements whose footprint lies on the segment become starts for the normal fit and
+  its verification (perception.detect), then for perception.smear.
 
 Nothing is accepted here: a start is only a start, judged by the smeared fit.
 """
@@ -52,6 +53,7 @@ MIN_HEIGHT_SHARE, HEIGHT_SLACK_MM = 0.7, 6.0
 MIN_ON_SEGMENT = 0.2  # share of a placement's footprint on the segment's own pixels
 PLACEMENTS = 4  # distinct placements returned, best first
 SAME_MM, SAME_DEG = 4.0, 12.0  # placements this close are one (neighbouring turns of one peak)
+SOURCE = "sweep"
 
 
 @dataclass(frozen=True)
@@ -163,13 +165,6 @@ def _render_face(model: PartModel, face: int, T_base_rest: np.ndarray, T_base_ca
     return _Templates(face, thetas, heights, footprints, int(u0), int(v0), T_base_rest, anchor)
 
 
-def _gaussian_transfer(shape: tuple[int, int], sigma: float) -> np.ndarray:
-    """The Gaussian blur's transfer function on an rfft2 grid."""
-    ky = scipy.fft.fftfreq(shape[0])[:, None]
-    kx = scipy.fft.rfftfreq(shape[1])[None, :]
-    return np.exp(-2.0 * np.pi**2 * sigma**2 * (kx**2 + ky**2))
-
-
 def height_misfit(heights: np.ndarray, footprints: np.ndarray, observed: np.ndarray, segment: np.ndarray,
                   sigma: float) -> tuple[np.ndarray, np.ndarray]:
     """For templates (K, n, n) centred on every pixel (a, b) of an observation (h, w): the mean
@@ -179,23 +174,28 @@ def height_misfit(heights: np.ndarray, footprints: np.ndarray, observed: np.ndar
     K, n, _ = heights.shape
     gh, gw = observed.shape
     half = n // 2
+    # Over the footprint W, sum (O - Hb)^2 = corr(W, O^2) - 2 corr(W Hb, O) + sum W Hb^2. The blur
+    # reaches beyond the footprint (grown by one bin, the blur is 2.5 sigma wide): summing Hb O
+    # and Hb^2 over all of Hb instead rewarded a template for standing next to a tall neighbour
+    # (a misfit of -58 mm^2 between two touching brackets, where neither was).
+    blurred = ndimage.gaussian_filter(heights, (0.0, sigma, sigma), mode="constant", truncate=4.0)
+    weighted = footprints * blurred
+    energy = (weighted * blurred).sum(axis=(1, 2))
     # corners t from -half (centre on the first pixel) to g - half - 1 (on the last): the
     # negative ones wrap to the array's end, which must be padding
     shape = (scipy.fft.next_fast_len(gh + half + 1), scipy.fft.next_fast_len(gw + half + 1, real=True))
     f_o = scipy.fft.rfft2(observed.astype(np.float32), s=shape, workers=-1)
     f_o2 = scipy.fft.rfft2((observed**2).astype(np.float32), s=shape, workers=-1)
     f_seg = scipy.fft.rfft2(segment.astype(np.float32), s=shape, workers=-1)
-    transfer = _gaussian_transfer(shape, sigma).astype(np.float32)
-    f_h = scipy.fft.rfft2(heights.astype(np.float32), s=shape, workers=-1) * transfer
+    f_h = scipy.fft.rfft2(weighted.astype(np.float32), s=shape, workers=-1)
     f_w = np.conj(scipy.fft.rfft2(footprints.astype(np.float32), s=shape, workers=-1))
-    # correlation sum_x A(x) B(x + t) = irfft2(conj(F A) F B); over the footprint,
-    # (O - Hb)^2 = W O^2 - 2 Hb O + Hb^2 (the blurred template lies inside its footprint)
+    # correlation sum_x A(x) B(x + t) = irfft2(conj(F A) F B)
     ssd = scipy.fft.irfft2(f_w * f_o2 - 2.0 * np.conj(f_h) * f_o, s=shape, workers=-1)
     on_segment = scipy.fft.irfft2(f_w * f_seg, s=shape, workers=-1)
     rows = np.arange(-half, gh - half) % shape[0]
     cols = np.arange(-half, gw - half) % shape[1]
     area = footprints.sum(axis=(1, 2))[:, None, None]
-    ssd = ssd[:, rows][:, :, cols] + _energy(heights, sigma)[:, None, None]
+    ssd = ssd[:, rows][:, :, cols] + energy[:, None, None]
     return ssd / area, on_segment[:, rows][:, :, cols] / area
 
 
@@ -217,19 +217,6 @@ def _face_placements(model: PartModel, tpl: _Templates, view: _View, sigma_bins:
             @ model.stable_poses[tpl.face]
         out.append(Placement(model, T, best))
     return out
-
-
-def _energy(heights: np.ndarray, sigma: float) -> np.ndarray:
-    """(K,) sum of squares of each blurred template (on an array just large enough that the blur
-    does not wrap: the sum does not depend on the padding)."""
-    n = heights.shape[1] + 2 * int(np.ceil(4 * sigma))
-    shape = (scipy.fft.next_fast_len(n), scipy.fft.next_fast_len(n, real=True))
-    f = scipy.fft.rfft2(heights, s=shape, workers=-1) * _gaussian_transfer(shape, sigma)
-    w = np.full(f.shape[-1], 2.0)
-    w[0] = 1.0
-    if shape[1] % 2 == 0:
-        w[-1] = 1.0
-    return (np.abs(f) ** 2 * w).sum(axis=(-2, -1)) / (shape[0] * shape[1])
 
 
 def _shifted(tpl: _Templates, shift_px, cam: Camera, T_base_camera, plane: Plane) -> np.ndarray:

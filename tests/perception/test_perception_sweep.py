@@ -31,7 +31,9 @@ def test_the_misfit_by_fft_is_the_misfit_summed_at_every_shift():
     sigma, n = 1.2, 15
     heights = np.zeros((2, n, n))
     heights[:, 5:10, 4:11] = rng.uniform(10.0, 50.0, size=(2, 5, 7))  # a border of 4 sigma stays empty
-    footprints = np.ones_like(heights)
+    # the footprint grown by one pixel, as the sweep's: the blur reaches beyond it, and the sum
+    # is over the footprint alone (a tall neighbour just outside it is no match)
+    footprints = ndimage.binary_dilation(heights > 0, structure=np.ones((1, 3, 3), dtype=bool)).astype(float)
     observed = rng.uniform(0.0, 40.0, size=(20, 17))
     segment = rng.random(observed.shape) < 0.3
     misfit, on_segment = sweep.height_misfit(heights, footprints, observed, segment, sigma)
@@ -45,8 +47,10 @@ def test_the_misfit_by_fft_is_the_misfit_summed_at_every_shift():
         blurred = ndimage.gaussian_filter(heights[k], sigma, mode="constant", truncate=6.0)
         for a, b in [(0, 0), (7, 3), (19, 16), (10, 0), (0, 12)]:
             window = padded[a : a + n, b : b + n]  # the template centred on (a, b)
-            assert misfit[k, a, b] == pytest.approx(((window - blurred) ** 2).mean(), rel=1e-3)
-            assert on_segment[k, a, b] == pytest.approx(seg_padded[a : a + n, b : b + n].mean(), abs=1e-4)
+            w = footprints[k]
+            assert misfit[k, a, b] == pytest.approx((w * (window - blurred) ** 2).sum() / w.sum(), rel=1e-3)
+            assert on_segment[k, a, b] == pytest.approx((w * seg_padded[a : a + n, b : b + n]).sum() / w.sum(),
+                                                        abs=1e-4)
 
 
 def _split_bracket_on_its_side(holder, seed: int):
@@ -109,3 +113,34 @@ def test_low_segments_and_plates_are_not_swept(holder):
     assert sweep.placements([blank], scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, seg.plane, segment.pixels, 3.0) == []
     assert sweep.placements(holder.models, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, seg.plane, segment.pixels,
                             3.0) == []
+
+
+def test_two_touching_brackets_in_one_segment_are_each_swept_and_found(holder):
+    """Time-of-flight clutter, seed 2, scene 30: brackets 3 and 4 each lie tilted on the hull face
+    across their flanges, touching, and one segment holds both (about 15 000 pixels each). The
+    yaw search centres its placements on the pair and the smeared fit counts the other's returns
+    against either; the sweep places one on each, and from there the normal fit and verification
+    find them. (Summed over all of the blurred template instead of its footprint, the misfit was
+    lowest between the two, where neither was.)"""
+    scene = pb.make_scene(30, "clutter", holder, "tof", 2)
+    pair = [t for t in scene.parts if t.object_id in (3, 4)]
+    assert len(pair) == 2 and all(t.name == BRACKET for t in pair)
+    largest = max(m.diameter for m in holder.models)
+    seg = D.segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT,
+                          D.OVERSIZE_RATIO * largest, holder.models)
+    ids = scene.object_ids.ravel()
+    segment = max(seg.segments, key=lambda s: int((ids[s.pixels] == 3).sum()))
+    assert all((ids[segment.pixels] == t.object_id).sum() > 0.9 * (ids == t.object_id).sum() for t in pair), \
+        "precondition: one segment holds both"
+    placed = sweep.placements(holder.models, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, seg.plane, segment.pixels,
+                              smear.first_sigma_px(seg.noise.edge_band_px))
+    for truth in pair:
+        errors = [pose_error(p.T_base_part, truth.T_base_object, p.model.symmetry_group) for p in placed[:2]]
+        assert any(t < 3.0 and r < 6.0 for t, r in errors), (truth.object_id, errors)
+    result, scored, outcomes = bench_outcomes(scene, holder)
+    assert outcomes[3] == outcomes[4] == "success", [r.reason for r in result.rejections]
+    assert "accepted_wrong" not in outcomes.values()
+    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+    assert result.timings_ms["sweep"] > 0.0
+    sharp = [d for d in result.detections if d.part_name == BRACKET and "smear_sigma_px" not in d.scores]
+    assert len(sharp) >= 2, "judged by the normal verification, not through the smear"
