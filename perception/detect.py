@@ -568,8 +568,15 @@ def match_segment(
                 return
 
     if starts is not None:
-        for m in models:
-            try_hypotheses(m, [h for sm, h in starts if sm is m], QUICK_GATES)
+        # each refined straight through to the finest gate, as the fast path's: the quick gates'
+        # pose of a standing bracket 0.5 mm off was held to 0.17 deg (> 0.15), the finer one is not
+        for m, h in starts:
+            cand = refined(m, h.T_base_part, FAST_GATES, h.source)
+            candidates.append(cand)
+            if cand.verdict.accepted:
+                told, twins = told_from_twins(cand)
+                return (told if told.verdict.accepted else None), [*candidates, *twins], timer.ms
+        return None, candidates, timer.ms
     # cheap screen: a model whose top view explains the segment much worse than the best is skipped
     screened = [m for m in models if yaw[m.name] and yaw[m.name][0].score >= params.screen_ratio * best_f1]
     for m in screened:
@@ -816,13 +823,7 @@ class _FrameMatcher:
             placed = sweep.placements(self.models, self.depth, self.camera, self.T_base_camera, self.seg.plane,
                                       segment.pixels, smear.first_sigma_px(frame.edge_band_px))
             self.timings["sweep"] += (time.perf_counter() - t) * 1e3
-            # Where the part shows more than thin strips, a placement is a start for the normal fit
-            # and its verification too: in a segment of two touching brackets, each tilted on the
-            # hull face across its flanges, the yaw search centres both on the pair, and the
-            # smeared fit counts the other's returns against either (0.18 explained); from the
-            # sweep's placement the normal fit came within 0.3 mm.
-            sharp, _, _ = self._match_segment(segment, [(p.model, coarse.Hypothesis(p.T_base_part, -p.mse, sweep.SOURCE))
-                                                        for p in placed])
+            sharp = self._match_placed(segment, placed)
             if sharp is not None:
                 return sharp
             t = time.perf_counter()
@@ -833,6 +834,20 @@ class _FrameMatcher:
         if out is None:
             return None
         return Candidate(out.model, out.T_base_part, out.verdict, smear.SOURCE)
+
+    def _match_placed(self, segment: SceneSegment, placed: list[sweep.Placement]) -> Candidate | None:
+        """The part found by the normal fit and verification from the sweep's placements, or None.
+
+        Where the part shows more than thin strips, a placement is a start for the normal path
+        too: in a segment of two touching brackets, each tilted on the hull face across its
+        flanges, the yaw search centres both on the pair, and the smeared fit counts the other's
+        returns against either (0.18 explained); from the sweep's placement the normal fit came
+        within 0.3 mm."""
+        if not placed:
+            return None
+        best, _, _ = self._match_segment(segment, [(p.model, coarse.Hypothesis(p.T_base_part, -p.mse, sweep.SOURCE))
+                                                   for p in placed])
+        return best
 
     def _match_segment(self, segment: SceneSegment, starts=None):
         best, cands, ms = match_segment(
@@ -897,7 +912,12 @@ class _FrameMatcher:
             built = self._build([union], union)
             if not built:
                 continue
-            best, _, ms = self._match_segment(built[0])
+            best, cands, ms = self._match_segment(built[0])
+            if best is None:
+                # a tall part in two fragments neither of which the sweep places it on (time of
+                # flight: a bracket standing on its flange, its 80 mm top apart from its 10 mm base)
+                best = self._match_smeared(built[0], cands)
+                best = best if best is not None and best.verdict.accepted else None
             if best is not None and (best.verdict.scores["fitness"] >= JOIN_MIN_FITNESS
                                      or self._explains_both(best, segment, other)):
                 return self._accept_rest(built[0], best, ms, union)

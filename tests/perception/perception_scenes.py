@@ -104,13 +104,17 @@ def T_camera_base() -> np.ndarray:
     return invert(T_BASE_CAMERA)
 
 
-def bench_outcomes(scene, holder):
-    """Detect in a bench scene (sim_drivers.perception_bench) and score it: (result, scored,
-    outcome per ground-truth object id)."""
+def bench_outcomes(scene, holder, seed: int = 0):
+    """Detect in a bench scene (sim_drivers.perception_bench) as the benchmark of that seed does
+    (its RANSAC seeded with it too) and score it: (result, scored, outcome per ground-truth
+    object id)."""
+    from dataclasses import replace
+
     from perception.detect import detect
     from sim_drivers import perception_bench as pb
 
-    result = detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS,
+    params = replace(pb.DETECT_PARAMS, seed=seed)
+    result = detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, params,
                     expected_plane=pb.BELT)
     scored = pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections], holder)
     outcomes = {t.object_id: outcome for t, (_, outcome, _) in zip(scene.parts, scored["per_part"], strict=True)}

@@ -223,3 +223,27 @@ def test_a_bracket_segmented_with_a_distractor_is_carved_out_at_its_smeared_fit(
     assert outcomes[truth.object_id] == "success", [r.reason for r in result.rejections]
     assert "accepted_wrong" not in outcomes.values()
     assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+
+
+def test_a_standing_bracket_in_two_fragments_is_found_joined(holder):
+    """Time-of-flight clutter, seed 2, scene 1: bracket 2 stands on its flange, 80 mm tall, in one
+    segment with a blank. Once the blank claims its part, the bracket is left in two fragments,
+    its top apart from its base; neither is a part alone, and joined they fail the normal path.
+    Joined and fitted through the smear, from the sweep's placement over both, it is found."""
+    scene = pb.make_scene(1, "clutter", holder, "tof", 2)
+    (truth,) = [t for t in scene.parts if t.object_id == 2]
+    model = holder.by_name[BRACKET]
+    assert truth.name == BRACKET and transform_points(truth.T_base_object, model.vertices)[:, 2].max() > 75.0, \
+        "precondition: standing"
+    largest = max(m.diameter for m in holder.models)
+    seg = D.segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT,
+                          D.OVERSIZE_RATIO * largest, holder.models)
+    ids = scene.object_ids.ravel()
+    segment = max(seg.segments, key=lambda s: int((ids[s.pixels] == truth.object_id).sum()))
+    blank = [t.object_id for t in scene.parts if t.name != BRACKET]
+    assert max((ids[segment.pixels] == b).sum() for b in blank) > (ids[segment.pixels] == truth.object_id).sum(), \
+        "precondition: segmented with a blank"
+    result, scored, outcomes = bench_outcomes(scene, holder, seed=2)
+    assert outcomes[truth.object_id] == "success", [r.reason for r in result.rejections]
+    assert "accepted_wrong" not in outcomes.values()
+    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0

@@ -137,7 +137,7 @@ def test_two_touching_brackets_in_one_segment_are_each_swept_and_found(holder):
     for truth in pair:
         errors = [pose_error(p.T_base_part, truth.T_base_object, p.model.symmetry_group) for p in placed[:2]]
         assert any(t < 3.0 and r < 6.0 for t, r in errors), (truth.object_id, errors)
-    result, scored, outcomes = bench_outcomes(scene, holder)
+    result, scored, outcomes = bench_outcomes(scene, holder, seed=2)
     assert outcomes[3] == outcomes[4] == "success", [r.reason for r in result.rejections]
     assert "accepted_wrong" not in outcomes.values()
     assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
