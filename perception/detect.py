@@ -740,7 +740,8 @@ class _FrameMatcher:
     its base (the wall between hides the belt). So, per segment, best first:
     - accepted: the part claims its silhouette; what of the segment it leaves is matched again;
     - rejected: it is cut in the image at ever deeper erosions, and the pieces are matched; a
-      segment that does not cut is tried joined with a nearby fragment, then carved by the
+      segment that does not cut is tried joined with a nearby fragment (on a sensor that smears
+      tall steps, the union through the smear too), then carved by the
       silhouette of its best pose if that pose explains most of it; on a sensor that smears
       tall steps it is then fitted through the smear (perception.smear, from its best poses or
       perception.sweep's, which are first refined and verified as the normal path's are), and
