@@ -169,3 +169,14 @@ def test_median_filter_is_scipys(size, shape):
     where = np.random.default_rng(size + 1).random(shape) < 0.3  # only these pixels, the rest filled
     expected = np.where(where, ndimage.median_filter(image, size=size), -1.0)
     assert np.array_equal(median_filter(image, size, where, fill=-1.0), expected)
+
+
+@pytest.mark.parametrize("shape, r", [((60, 80), 1), ((60, 80), 2), ((23, 31), 5), ((7, 3), 4), ((1, 9), 2), ((12, 12), 0)])
+def test_grown_is_the_square_maximum_filter(shape, r):
+    """The separable OR of shifts gives the same pixels as scipy's (2r+1)-square maximum filter,
+    at the image border too (nothing beyond it) and for r as large as the image."""
+    rng = np.random.default_rng(r)
+    mask = rng.random(shape) < 0.05
+    mask[0, 0] = mask[-1, -1] = True
+    expected = ndimage.maximum_filter(mask, size=2 * r + 1, mode="constant", cval=False)
+    assert np.array_equal(preprocess.grown(mask, r), expected)
