@@ -541,6 +541,17 @@ def match_segment(
         t = timer.add("disambiguate", t)
         return told, twins
 
+    if starts is not None:
+        # each refined straight through to the finest gate, as the fast path's: the quick gates'
+        # pose of a standing bracket 0.5 mm off was held to 0.17 deg (> 0.15), the finer one is not
+        for m, h in starts:
+            cand = refined(m, h.T_base_part, FAST_GATES, h.source)
+            candidates.append(cand)
+            if cand.verdict.accepted:
+                told, twins = told_from_twins(cand)
+                return (told if told.verdict.accepted else None), [*candidates, *twins], timer.ms
+        return None, candidates, timer.ms
+
     top = max(((h, m) for m in models for h in yaw[m.name][:1]), key=lambda hm: hm[0].score, default=None)
     if top is not None:
         # fast path: the best top-view placement refined straight through to the finest gate and
@@ -567,21 +578,11 @@ def match_segment(
             if verdict.accepted and cand.quality >= params.early_accept_quality:
                 return
 
-    if starts is not None:
-        # each refined straight through to the finest gate, as the fast path's: the quick gates'
-        # pose of a standing bracket 0.5 mm off was held to 0.17 deg (> 0.15), the finer one is not
-        for m, h in starts:
-            cand = refined(m, h.T_base_part, FAST_GATES, h.source)
-            candidates.append(cand)
-            if cand.verdict.accepted:
-                told, twins = told_from_twins(cand)
-                return (told if told.verdict.accepted else None), [*candidates, *twins], timer.ms
-        return None, candidates, timer.ms
     # cheap screen: a model whose top view explains the segment much worse than the best is skipped
     screened = [m for m in models if yaw[m.name] and yaw[m.name][0].score >= params.screen_ratio * best_f1]
     for m in screened:
         try_hypotheses(m, yaw[m.name], QUICK_GATES)
-    if starts is None and (params.coarse_strategy != "auto" or not any(c.verdict.accepted for c in candidates)):
+    if params.coarse_strategy != "auto" or not any(c.verdict.accepted for c in candidates):
         for m in models:
             if m not in screened:
                 try_hypotheses(m, yaw[m.name], QUICK_GATES)
@@ -917,8 +918,8 @@ class _FrameMatcher:
             if best is None:
                 # a tall part in two fragments neither of which the sweep places it on (time of
                 # flight: a bracket standing on its flange, its 80 mm top apart from its 10 mm base)
-                best = self._match_smeared(built[0], cands)
-                best = best if best is not None and best.verdict.accepted else None
+                smeared = self._match_smeared(built[0], cands)
+                best = smeared if smeared is not None and smeared.verdict.accepted else None
             if best is not None and (best.verdict.scores["fitness"] >= JOIN_MIN_FITNESS
                                      or self._explains_both(best, segment, other)):
                 return self._accept_rest(built[0], best, ms, union)
