@@ -18,7 +18,8 @@ about half the time). So the poses are searched where segmentation does not matt
 - the best placements whose footprint lies on the segment become starts for the normal fit and
   its verification (perception.detect), then for perception.smear.
 
-Nothing is accepted here: a start is only a start, judged by the smeared fit.
+Nothing is accepted here: a start is only a start, judged by the normal verification or the
+smeared fit.
 """
 
 from __future__ import annotations
