@@ -174,7 +174,21 @@ SILHOUETTE_REUSE_MM = 0.5
 MAX_FIT_EDGES = 6000
 
 COARSE_GATE_STRIDE = 3
+# A wider gate only brings the pose into the next one's basin: it stops once a step moves the part
+# by less than this share of the gate (0.08 mm at 4 mm). Measured on 30 singles each: iterations
+# 259 -> 195 (structured light), 1203 -> 1125 (time of flight), the same errors to 1e-4 mm. At
+# 0.05 a bracket in clutter, 5 mm off and drifting ~0.2 mm a step, stopped short and was lost.
+WIDE_GATE_STOP_SHARE = 0.02
 COARSE_GATE_MIN_POINTS = 1500  # below this every point is used at every gate
+
+
+def _largest_motion_mm(xi: np.ndarray, model: PartModel) -> float:
+    """A bound on how far the step (omega, tau) moves any point of the part: |tau| + |omega| r, r
+    the farthest vertex from the part origin (which a CAD file may put anywhere)."""
+    reach = model.runtime.get("origin_reach_mm")
+    if reach is None:
+        reach = model.runtime["origin_reach_mm"] = float(np.linalg.norm(model.vertices, axis=1).max())
+    return float(np.linalg.norm(xi[3:]) + np.linalg.norm(xi[:3]) * reach)
 
 
 def refine(
@@ -273,6 +287,8 @@ def refine(
             if np.linalg.norm(xi[:3]) < tolerance and np.linalg.norm(xi[3:]) < tolerance * 100:
                 converged = True
                 break
+            if k < len(gates_mm) - 1 and _largest_motion_mm(xi, model) < WIDE_GATE_STOP_SHARE * gate:
+                break  # well inside the next gate's reach: that gate goes on from here
             if np.all(np.abs(xi) < STOP_SIGMA_RATIO * _formal_sigma(damped)):
                 # steps far below what the data can resolve: noise being chased
                 converged = True
