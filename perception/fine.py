@@ -165,9 +165,11 @@ def _rest_prior(model: PartModel, belt: Plane, T_base_part: np.ndarray, sigma_mm
 
 
 # The silhouette seen from the camera changes only when the view does: once the camera, in the part
-# frame, has moved less than this since the silhouette was found, it is reused (0.5 mm at 600 mm is
-# 0.05 deg of view; the later iterations move far less, and finding it is ~0.8 ms a step)
-SILHOUETTE_REUSE_MM = 0.5
+# frame, has moved less than this since the silhouette was found, it is reused. 2 mm at 600 mm is
+# 0.2 deg of view: an edge changes side only if one of its faces is within 0.2 deg of grazing.
+# (0.5 mm found it again on 54 % of the time-of-flight iterations, whose rotation steps are larger,
+# at ~1.8 ms each; 2 mm took the fine stage 11 % less time there, with the same errors to 1e-3 mm.)
+SILHOUETTE_REUSE_MM = 2.0
 
 # The fit uses at most this many edge observations (bounded time on clutter); verification uses
 # them all, as its coverage test needs them about a pixel apart along the outline
