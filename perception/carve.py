@@ -7,7 +7,8 @@ holes included, fits the cluster's footprint well only where a part really lies 
 off its place puts solid where the scene has holes and holes where it is solid).
 
 Greedy: for every model, resting pose and yaw, the footprint is correlated with the cluster's
-occupancy raster over all xy offsets at once (FFT); the placement that explains the most cells
+occupancy raster over all xy offsets at once (FFT, all yaws of a resting pose in one batch); the
+placement that explains the most cells
 with a score of at least MIN_SCORE is carved out, and the search repeats on what is left while
 that is still larger than any model. The pieces then go through the normal matching and
 verification; carving only decides which pixels are matched together, never a pose.
@@ -19,8 +20,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
-from scipy.signal import fftconvolve
+from scipy import fft, ndimage
 
 from perception.coarse import plane_frame
 from perception.geometry import invert, transform_points
@@ -41,9 +41,29 @@ class _Footprint:
     cells: int
 
 
-def _footprints(model: PartModel) -> list[_Footprint]:
-    """The model's top-view footprint for every resting pose and yaw step, built once per model."""
-    key = ("carve_footprints", CELL_MM, YAW_STEP_DEG)
+@dataclass(frozen=True)
+class _Batch:
+    """The footprints of one resting pose at every yaw, and their kernels stacked for one FFT."""
+
+    footprints: tuple[_Footprint, ...]
+    kernels: np.ndarray  # (yaws, A, B) float32: +1 solid, -1 hole, 0 beyond a footprint's own (a, b)
+
+
+def _footprint(xy: np.ndarray, yaw: float) -> _Footprint:
+    c, s = np.cos(yaw), np.sin(yaw)
+    r = xy @ np.array([[c, s], [-s, c]])
+    ij = np.floor((r - r.min(axis=0)) / CELL_MM).astype(np.int64) + 1
+    solid = np.zeros(tuple(ij.max(axis=0) + 2), dtype=bool)
+    solid[ij[:, 0], ij[:, 1]] = True
+    solid = ndimage.binary_closing(solid, border_value=0)  # sampling gaps, not holes
+    filled = ndimage.binary_fill_holes(solid)
+    carve = ndimage.binary_dilation(filled)
+    return _Footprint(solid, filled & ~solid, carve, int(solid.sum()))
+
+
+def _batches(model: PartModel) -> list[_Batch]:
+    """The model's top-view footprints for every resting pose and yaw step, built once per model."""
+    key = ("carve_batches", CELL_MM, YAW_STEP_DEG)
     cached = model.runtime.get(key)
     if cached is not None:
         return cached
@@ -51,16 +71,13 @@ def _footprints(model: PartModel) -> list[_Footprint]:
     for T_rest_part in model.stable_poses:
         xy = (model.points @ T_rest_part[:3, :3].T)[:, :2]
         xy -= xy.mean(axis=0)
-        for yaw in np.radians(np.arange(0.0, 360.0, YAW_STEP_DEG)):
-            c, s = np.cos(yaw), np.sin(yaw)
-            r = xy @ np.array([[c, s], [-s, c]])
-            ij = np.floor((r - r.min(axis=0)) / CELL_MM).astype(np.int64) + 1
-            solid = np.zeros(tuple(ij.max(axis=0) + 2), dtype=bool)
-            solid[ij[:, 0], ij[:, 1]] = True
-            solid = ndimage.binary_closing(solid, border_value=0)  # sampling gaps, not holes
-            filled = ndimage.binary_fill_holes(solid)
-            carve = ndimage.binary_dilation(filled)
-            out.append(_Footprint(solid, filled & ~solid, carve, int(solid.sum())))
+        fps = tuple(_footprint(xy, yaw) for yaw in np.radians(np.arange(0.0, 360.0, YAW_STEP_DEG)))
+        shape = np.max([fp.solid.shape for fp in fps], axis=0)
+        kernels = np.zeros((len(fps), *shape), dtype=np.float32)
+        for k, fp in enumerate(fps):
+            a, b = fp.solid.shape
+            kernels[k, :a, :b] = fp.solid.astype(np.float32) - fp.holes.astype(np.float32)
+        out.append(_Batch(fps, kernels))
     model.runtime[key] = out
     return out
 
@@ -73,22 +90,37 @@ class _Placement:
     offset: tuple[int, int]  # footprint cell (0, 0) sits on this raster cell
 
 
+def _explained(occupied_spectrum: np.ndarray, shape: tuple[int, int], kernels: np.ndarray) -> np.ndarray:
+    """(yaws, H, W) cells explained (solid over occupied minus holes over occupied) with each
+    kernel's cell (0, 0) on each raster cell.
+
+    Circular correlation at the raster's own size: for an offset where the footprint lies wholly
+    inside the raster (the only ones read), no index wraps. Solid and holes in one signed kernel,
+    as the correlation is linear; the counts are whole, so rounding removes the FFT's noise.
+    """
+    spectra = fft.rfft2(kernels, s=shape, axes=(1, 2), workers=2)  # (crops only zeros of the padding)
+    corr = fft.irfft2(occupied_spectrum[None] * np.conj(spectra), s=shape, axes=(1, 2), workers=2)
+    return np.rint(corr)
+
+
 def _best_placement(occupied: np.ndarray, models: Sequence[PartModel]) -> _Placement | None:
     best = None
+    h, w = occupied.shape
+    spectrum = fft.rfft2(occupied)
     for model in models:
-        for fp in _footprints(model):
-            if fp.solid.shape[0] > occupied.shape[0] or fp.solid.shape[1] > occupied.shape[1]:
+        for batch in _batches(model):
+            fits = [k for k, fp in enumerate(batch.footprints) if fp.solid.shape[0] <= h and fp.solid.shape[1] <= w]
+            if not fits:
                 continue
-            # correlation: flip the kernel for a convolution; 'valid' = footprint wholly inside
-            on = fftconvolve(occupied, fp.solid[::-1, ::-1].astype(np.float32), mode="valid")
-            over_holes = fftconvolve(occupied, fp.holes[::-1, ::-1].astype(np.float32), mode="valid")
-            explained = on - over_holes
-            k = int(np.argmax(explained))
-            i, j = np.unravel_index(k, explained.shape)
-            value = float(explained[i, j])
-            score = value / fp.cells
-            if score >= MIN_SCORE and (best is None or value > best.explained):
-                best = _Placement(value, score, fp, (int(i), int(j)))
+            explained = _explained(spectrum, (h, w), batch.kernels[fits])
+            for e, k in zip(explained, fits, strict=True):
+                fp = batch.footprints[k]
+                valid = e[: h - fp.solid.shape[0] + 1, : w - fp.solid.shape[1] + 1]  # footprint wholly inside
+                i, j = np.unravel_index(int(np.argmax(valid)), valid.shape)
+                value = float(valid[i, j])
+                score = value / fp.cells
+                if score >= MIN_SCORE and (best is None or value > best.explained):
+                    best = _Placement(value, score, fp, (int(i), int(j)))
     return best
 
 
