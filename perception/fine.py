@@ -165,11 +165,11 @@ def _rest_prior(model: PartModel, belt: Plane, T_base_part: np.ndarray, sigma_mm
 
 
 # The silhouette seen from the camera changes only when the view does: once the camera, in the part
-# frame, has moved less than this since the silhouette was found, it is reused. 2 mm at 600 mm is
-# 0.2 deg of view: an edge changes side only if one of its faces is within 0.2 deg of grazing.
-# (0.5 mm found it again on 54 % of the time-of-flight iterations, whose rotation steps are larger,
-# at ~1.8 ms each; 2 mm took the fine stage 11 % less time there, with the same errors to 1e-3 mm.)
-SILHOUETTE_REUSE_MM = 2.0
+# frame, has moved less than this since the silhouette was found, it is reused (0.5 mm at 600 mm is
+# 0.05 deg of view; the later iterations move far less, and finding it is ~0.8 ms a step). 2 mm made
+# the time-of-flight fine stage 11 % faster with the same single-part errors, but lost a bracket
+# in structured-light clutter whose fit starts 5 mm off.
+SILHOUETTE_REUSE_MM = 0.5
 
 # The fit uses at most this many edge observations (bounded time on clutter); verification uses
 # them all, as its coverage test needs them about a pixel apart along the outline
@@ -178,7 +178,7 @@ MAX_FIT_EDGES = 6000
 COARSE_GATE_STRIDE = 3
 # A wider gate only brings the pose into the next one's basin: it stops once a step moves the part
 # by less than this share of the gate (0.08 mm at 4 mm). Measured on 30 singles each: iterations
-# 259 -> 195 (structured light), 1203 -> 1125 (time of flight), the same errors to 1e-4 mm. At
+# 259 -> 189 (structured light), 1203 -> 1099 (time of flight), the same errors to 1e-4 mm. At
 # 0.05 a bracket in clutter, 5 mm off and drifting ~0.2 mm a step, stopped short and was lost.
 WIDE_GATE_STOP_SHARE = 0.02
 COARSE_GATE_MIN_POINTS = 1500  # below this every point is used at every gate
