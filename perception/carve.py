@@ -103,8 +103,30 @@ def _explained(occupied_spectrum: np.ndarray, shape: tuple[int, int], kernels: n
     return np.rint(corr)
 
 
+def _middle_of_best(explained: np.ndarray) -> tuple[int, int]:
+    """The offset of most cells explained; of several tied ones, the one nearest their mean: a
+    footprint that slides along a plateau of equal counts is best placed in the middle of it."""
+    best = explained.max()
+    ii, jj = np.nonzero(explained == best)
+    if len(ii) == 1:
+        return int(ii[0]), int(jj[0])
+    k = int(np.argmin((ii - ii.mean()) ** 2 + (jj - jj.mean()) ** 2))
+    return int(ii[k]), int(jj[k])
+
+
+def _collateral(occupied: np.ndarray, placement: _Placement) -> float:
+    """Occupied cells a placement would carve without explaining them (its one-cell margin)."""
+    fp, (i, j) = placement.footprint, placement.offset
+    a, b = fp.carve.shape
+    margin = fp.carve & ~fp.solid & ~fp.holes
+    return float(occupied[i : i + a, j : j + b][margin[: occupied.shape[0] - i, : occupied.shape[1] - j]].sum())
+
+
 def _best_placement(occupied: np.ndarray, models: Sequence[PartModel]) -> _Placement | None:
-    best = None
+    """The placement that explains the most cells (at least MIN_SCORE of its footprint). Of equals,
+    the one that carves the fewest cells it does not explain: a square blank at 130 and at 220 deg
+    explains the same, and the other takes a neighbour's edge with it."""
+    tied: list[_Placement] = []
     h, w = occupied.shape
     spectrum = fft.rfft2(occupied)
     for model in models:
@@ -116,12 +138,17 @@ def _best_placement(occupied: np.ndarray, models: Sequence[PartModel]) -> _Place
             for e, k in zip(explained, fits, strict=True):
                 fp = batch.footprints[k]
                 valid = e[: h - fp.solid.shape[0] + 1, : w - fp.solid.shape[1] + 1]  # footprint wholly inside
-                i, j = np.unravel_index(int(np.argmax(valid)), valid.shape)
+                i, j = _middle_of_best(valid)
                 value = float(valid[i, j])
                 score = value / fp.cells
-                if score >= MIN_SCORE and (best is None or value > best.explained):
-                    best = _Placement(value, score, fp, (int(i), int(j)))
-    return best
+                if score < MIN_SCORE or (tied and value < tied[0].explained):
+                    continue
+                if tied and value > tied[0].explained:
+                    tied = []
+                tied.append(_Placement(value, score, fp, (int(i), int(j))))
+    if not tied:
+        return None
+    return min(tied, key=lambda p: _collateral(occupied, p))  # (the first of equals)
 
 
 def carve(

@@ -177,10 +177,12 @@ MAX_FIT_EDGES = 6000
 
 COARSE_GATE_STRIDE = 3
 # A wider gate only brings the pose into the next one's basin: it stops once a step moves the part
-# by less than this share of the gate (0.08 mm at 4 mm). Measured on 30 singles each: iterations
-# 259 -> 189 (structured light), 1203 -> 1099 (time of flight), the same errors to 1e-4 mm. At
-# 0.05 a bracket in clutter, 5 mm off and drifting ~0.2 mm a step, stopped short and was lost.
-WIDE_GATE_STOP_SHARE = 0.02
+# by less than this share of the gate (0.04 mm at 4 mm); the finest still converges to
+# STOP_SIGMA_RATIO. At 0.02 the single-part errors were the same to 1e-4 mm with a quarter fewer
+# iterations, but brackets in clutter whose fits start 5 mm off and drift ~0.1 mm a step were lost
+# (bench seed 0: structured light scene 5, stereo scene 14); 0.01 keeps them, and on 30 singles
+# takes 259 -> 199 iterations (structured light), 1203 -> 1149 (time of flight).
+WIDE_GATE_STOP_SHARE = 0.01
 COARSE_GATE_MIN_POINTS = 1500  # below this every point is used at every gate
 
 

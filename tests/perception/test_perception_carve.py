@@ -49,3 +49,12 @@ def test_a_stamped_footprint_is_found_where_it_was_stamped(models):
     assert placement.score == pytest.approx(1.0)
     assert placement.explained == fp.cells
     assert placement.offset == (17, 9)
+
+
+def test_of_tied_offsets_the_middle_one_is_taken():
+    explained = np.zeros((5, 9))
+    explained[2, 3:8] = 7.0  # a footprint sliding along a plateau of equal counts
+    explained[4, 0] = 6.0
+    assert carve._middle_of_best(explained) == (2, 5)
+    explained[0, 0] = 8.0
+    assert carve._middle_of_best(explained) == (0, 0)

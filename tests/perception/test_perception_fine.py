@@ -61,7 +61,7 @@ def test_a_bracket_on_its_side_next_to_neighbours_is_held_flat_by_the_belt(model
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_wide_gates_stopping_early_leave_the_final_pose_where_running_them_out_does(model_cache, monkeypatch, seed):
     """The wider gates only bring a pose into the finest gate's basin: stopping them once a step
-    moves the part by 2 % of the gate costs no more iterations and ends on the pose that running them to
+    moves the part by 1 % of the gate costs no more iterations and ends on the pose that running them to
     convergence gives (structured-light singles, starts 3 mm and 3 deg off the truth)."""
     from perception_scenes import REPO
 
