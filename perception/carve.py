@@ -8,9 +8,9 @@ off its place puts solid where the scene has holes and holes where it is solid).
 
 Greedy: for every model, resting pose and yaw, the footprint is correlated with the cluster's
 occupancy raster over all xy offsets at once (FFT, all yaws of a resting pose in one batch); the
-placement that explains the most cells
-with a score of at least MIN_SCORE is carved out, and the search repeats on what is left while
-that is still larger than any model. The pieces then go through the normal matching and
+placement that explains the most cells with a score of at least MIN_SCORE is carved out (of a
+footprint's tied offsets the middle one), and the search repeats on what is left while that is
+still larger than any model. The pieces then go through the normal matching and
 verification; carving only decides which pixels are matched together, never a pose.
 """
 
@@ -114,19 +114,10 @@ def _middle_of_best(explained: np.ndarray) -> tuple[int, int]:
     return int(ii[k]), int(jj[k])
 
 
-def _collateral(occupied: np.ndarray, placement: _Placement) -> float:
-    """Occupied cells a placement would carve without explaining them (its one-cell margin)."""
-    fp, (i, j) = placement.footprint, placement.offset
-    a, b = fp.carve.shape
-    margin = fp.carve & ~fp.solid & ~fp.holes
-    return float(occupied[i : i + a, j : j + b][margin[: occupied.shape[0] - i, : occupied.shape[1] - j]].sum())
-
-
 def _best_placement(occupied: np.ndarray, models: Sequence[PartModel]) -> _Placement | None:
-    """The placement that explains the most cells (at least MIN_SCORE of its footprint). Of equals,
-    the one that carves the fewest cells it does not explain: a square blank at 130 and at 220 deg
-    explains the same, and the other takes a neighbour's edge with it."""
-    tied: list[_Placement] = []
+    """The placement that explains the most cells (at least MIN_SCORE of its footprint); of a
+    footprint's tied offsets the middle one, of tied footprints the first."""
+    best = None
     h, w = occupied.shape
     spectrum = fft.rfft2(occupied)
     for model in models:
@@ -141,14 +132,9 @@ def _best_placement(occupied: np.ndarray, models: Sequence[PartModel]) -> _Place
                 i, j = _middle_of_best(valid)
                 value = float(valid[i, j])
                 score = value / fp.cells
-                if score < MIN_SCORE or (tied and value < tied[0].explained):
-                    continue
-                if tied and value > tied[0].explained:
-                    tied = []
-                tied.append(_Placement(value, score, fp, (int(i), int(j))))
-    if not tied:
-        return None
-    return min(tied, key=lambda p: _collateral(occupied, p))  # (the first of equals)
+                if score >= MIN_SCORE and (best is None or value > best.explained):
+                    best = _Placement(value, score, fp, (int(i), int(j)))
+    return best
 
 
 def carve(
