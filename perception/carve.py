@@ -90,15 +90,18 @@ class _Placement:
     offset: tuple[int, int]  # footprint cell (0, 0) sits on this raster cell
 
 
-def _explained(occupied_spectrum: np.ndarray, shape: tuple[int, int], kernels: np.ndarray) -> np.ndarray:
+def _explained(
+    occupied_spectrum: np.ndarray, shape: tuple[int, int], kernels: np.ndarray, spectra: np.ndarray | None = None
+) -> np.ndarray:
     """(yaws, H, W) cells explained (solid over occupied minus holes over occupied) with each
-    kernel's cell (0, 0) on each raster cell.
+    kernel's cell (0, 0) on each raster cell. spectra: the kernels' rfft2 at `shape`, if known.
 
     Circular correlation at the raster's own size: for an offset where the footprint lies wholly
     inside the raster (the only ones read), no index wraps. Solid and holes in one signed kernel,
     as the correlation is linear; the counts are whole, so rounding removes the FFT's noise.
     """
-    spectra = fft.rfft2(kernels, s=shape, axes=(1, 2), workers=2)  # (crops only zeros of the padding)
+    if spectra is None:
+        spectra = fft.rfft2(kernels, s=shape, axes=(1, 2), workers=2)  # (crops only zeros of the padding)
     corr = fft.irfft2(occupied_spectrum[None] * np.conj(spectra), s=shape, axes=(1, 2), workers=2)
     return np.rint(corr)
 
@@ -114,18 +117,29 @@ def _middle_of_best(explained: np.ndarray) -> tuple[int, int]:
     return int(ii[k]), int(jj[k])
 
 
-def _best_placement(occupied: np.ndarray, models: Sequence[PartModel]) -> _Placement | None:
+def _best_placement(
+    occupied: np.ndarray, models: Sequence[PartModel], spectra: dict | None = None
+) -> _Placement | None:
     """The placement that explains the most cells (at least MIN_SCORE of its footprint); of a
-    footprint's tied offsets the middle one, of tied footprints the first."""
+    footprint's tied offsets the middle one, of tied footprints the first.
+
+    spectra: per batch, the footprints that fit this raster's shape and their kernels' spectra;
+    one carve() keeps it across its repeats (the raster's shape does not change there).
+    """
+    spectra = {} if spectra is None else spectra
     best = None
     h, w = occupied.shape
     spectrum = fft.rfft2(occupied)
     for model in models:
         for batch in _batches(model):
-            fits = [k for k, fp in enumerate(batch.footprints) if fp.solid.shape[0] <= h and fp.solid.shape[1] <= w]
+            if id(batch) not in spectra:
+                fits = [k for k, fp in enumerate(batch.footprints) if fp.solid.shape[0] <= h and fp.solid.shape[1] <= w]
+                kernels = batch.kernels[fits]
+                spectra[id(batch)] = (fits, fft.rfft2(kernels, s=(h, w), axes=(1, 2), workers=2) if fits else None)
+            fits, kernel_spectra = spectra[id(batch)]
             if not fits:
                 continue
-            explained = _explained(spectrum, (h, w), batch.kernels[fits])
+            explained = _explained(spectrum, (h, w), batch.kernels[fits], kernel_spectra)
             for e, k in zip(explained, fits, strict=True):
                 fp = batch.footprints[k]
                 valid = e[: h - fp.solid.shape[0] + 1, : w - fp.solid.shape[1] + 1]  # footprint wholly inside
@@ -158,12 +172,13 @@ def carve(
     shape = tuple(ij.max(axis=0) + 2)
     left = np.ones(len(pixels), dtype=bool)
     pieces = []
+    spectra: dict = {}  # the footprints' spectra at this raster's shape, for every repeat
     for _ in range(MAX_PARTS):
         if not left.any() or extent_mm(points_base[left]) <= max_extent_mm:
             break
         occupied = np.zeros(shape, dtype=np.float32)
         occupied[ij[left, 0], ij[left, 1]] = 1.0
-        placement = _best_placement(occupied, models)
+        placement = _best_placement(occupied, models, spectra)
         if placement is None:
             break
         fp, (oi, oj) = placement.footprint, placement.offset

@@ -186,13 +186,10 @@ WIDE_GATE_STOP_SHARE = 0.01
 COARSE_GATE_MIN_POINTS = 1500  # below this every point is used at every gate
 
 
-def _largest_motion_mm(xi: np.ndarray, model: PartModel) -> float:
+def _largest_motion_mm(xi: np.ndarray, reach_mm: float) -> float:
     """A bound on how far the step (omega, tau) moves any point of the part: |tau| + |omega| r, r
-    the farthest vertex from the part origin (which a CAD file may put anywhere)."""
-    reach = model.runtime.get("origin_reach_mm")
-    if reach is None:
-        reach = model.runtime["origin_reach_mm"] = float(np.linalg.norm(model.vertices, axis=1).max())
-    return float(np.linalg.norm(xi[3:]) + np.linalg.norm(xi[:3]) * reach)
+    (reach_mm) the farthest vertex from the part origin (which a CAD file may put anywhere)."""
+    return float(np.linalg.norm(xi[3:]) + np.linalg.norm(xi[:3]) * reach_mm)
 
 
 def refine(
@@ -227,6 +224,7 @@ def refine(
     if len(edge_points) > MAX_FIT_EDGES:
         edge_points = edge_points[:: int(np.ceil(len(edge_points) / MAX_FIT_EDGES))]
     silhouette_from = np.full(3, np.inf)
+    reach_mm = float(np.linalg.norm(model.vertices, axis=1).max())  # see _largest_motion_mm
     for k, gate in enumerate(gates_mm):
         converged = False
         # the wider gates only bring the pose into the basin: a third of the points do that as well
@@ -291,7 +289,7 @@ def refine(
             if np.linalg.norm(xi[:3]) < tolerance and np.linalg.norm(xi[3:]) < tolerance * 100:
                 converged = True
                 break
-            if k < len(gates_mm) - 1 and _largest_motion_mm(xi, model) < WIDE_GATE_STOP_SHARE * gate:
+            if k < len(gates_mm) - 1 and _largest_motion_mm(xi, reach_mm) < WIDE_GATE_STOP_SHARE * gate:
                 break  # well inside the next gate's reach: that gate goes on from here
             if np.all(np.abs(xi) < STOP_SIGMA_RATIO * _formal_sigma(damped)):
                 # steps far below what the data can resolve: noise being chased
