@@ -1,6 +1,6 @@
 """Detection: depth frame in, verified part types and poses out.
 
-    crop -> belt plane -> voxel grid -> outliers -> clusters (footprints) -> segment in the image
+    crop -> belt plane -> flying pixels -> voxel grid -> clusters (footprints) -> segment in the image
     -> per segment and model: coarse hypotheses -> quick refinement -> verification
     -> fine refinement of the best -> final verification -> best verified (part, pose)
 
@@ -50,6 +50,7 @@ FAST_GATES = QUICK_GATES + FINE_GATES[-1:]
 FINE_TRIES = 2  # accepted quick poses given the full refinement, best first
 SAME_POSE_MM, SAME_POSE_DEG = 1.0, 1.0
 OVERSIZE_RATIO = 1.3  # a footprint beyond 1.3 x the largest model diameter cannot be one part
+FLYING_PIXEL_TOL = 2.0  # a return's neighbours agree with it within this many belt-removal distances
 NOISY_SENSOR_MM, NOISY_SMOOTH_PX = 1.0, 5  # depth noise above which segments are classified smoothed
 # The surface returns used for fitting keep this far from the outline: mixed pixels of a smeared
 # tall step (2 mm sigma) pull the fit (a bracket on its side came out 1.4 mm / 1.8 deg off).
@@ -167,24 +168,26 @@ def segment_scene(
     pix = preprocess.pixel_indices(pts_cam[above[idx]], camera)
     t = timer.add("crop", t)
 
+    if not noisy:
+        # (the dense-returns test above already dropped what stands alone on a noisy sensor)
+        # Flying pixels go here, or they join a part's cluster from far off in the plane and its
+        # segment reaches out to them: without any filter a bracket in stereo clutter (bench
+        # seed 0 scene 18) was lost that way. This replaces open3d's statistical filter on the
+        # voxels, 7 ms a frame (structured light) and 17 (stereo), for ~2.5.
+        supported = preprocess.supported_returns(pix, cam_depth, FLYING_PIXEL_TOL * params.plane_distance_mm)
+        pts, pix = pts[supported], pix[supported]
+    t = timer.add("outliers", t)
     voxel_mm = _grouping_voxel_mm(params)
     centroids, voxel_of = preprocess.voxel_grid(pts, voxel_mm)
     t = timer.add("voxel", t)
-    if noisy:
-        # the dense-returns test above is the image's stronger form of the statistical filter: a
-        # return alone in its window (a flying pixel, a belt survivor) is already gone
-        keep = np.arange(len(centroids))
-    else:
-        keep = preprocess.statistical_inliers(centroids, params.outlier_neighbors, params.outlier_std_ratio)
-    t = timer.add("outliers", t)
     # a surface seen from above covers (voxel)^-2 voxels: the minimum cluster keeps its area
     min_points = max(int(round(params.min_cluster_points * (params.voxel_mm / voxel_mm) ** 2)), 1)
-    clusters = preprocess.cluster(centroids[keep], params.cluster_distance_mm, min_points, plane)
+    clusters = preprocess.cluster(centroids, params.cluster_distance_mm, min_points, plane)
     t = timer.add("cluster", t)
 
     label = np.full(len(centroids), -1, dtype=np.int64)
     for k, c in enumerate(clusters):
-        label[keep[c]] = k
+        label[c] = k
     pixel_label = label[voxel_of]
     segments = []
     seg_images = []
@@ -193,7 +196,7 @@ def segment_scene(
     for k, c in enumerate(clusters):
         pk = pix[pixel_label == k]
         parts = [pk]
-        if _footprint_extent(centroids[keep[c]], plane) > max_extent_mm:
+        if _footprint_extent(centroids[c], plane) > max_extent_mm:
             parts = _split_oversize(pk, cam_depth, camera, T_base_camera, plane, params, max_extent_mm)
             parts = [q for part in parts for q in _carve_oversize(part, cam_depth, camera, T_base_camera, plane,
                                                                   models, max_extent_mm)]
@@ -219,7 +222,7 @@ def segment_scene(
 
 
 def _grouping_voxel_mm(params: DetectParams) -> float:
-    """Voxel of the outlier filter and the clustering: half the cluster distance.
+    """Voxel of the clustering: half the cluster distance.
 
     Only grouping uses these voxels (the segments' points come from the depth image), and
     neighbouring voxels half the link distance apart stay linked. Finer costs time for nothing:
@@ -1018,7 +1021,7 @@ def detect(
     largest = max((m.diameter for m in models), default=np.inf)
     seg = segment_scene(points_camera, depth, camera, T_base_camera, params, expected_plane, OVERSIZE_RATIO * largest,
                         models)
-    timings = {k: 0.0 for k in ("crop", "plane", "voxel", "outliers", "cluster", "segment", "noise")}
+    timings = {k: 0.0 for k in ("crop", "plane", "outliers", "voxel", "cluster", "segment", "noise")}
     timings.update(seg.timings_ms)
     for k in ("features", "coarse", "fine", "verify", "disambiguate", "claim", "smear", "sweep"):
         timings[k] = 0.0

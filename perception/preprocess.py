@@ -1,4 +1,4 @@
-"""Scene preprocessing: ROI crop, voxel grid, outlier removal, belt-plane removal, clustering.
+"""Scene preprocessing: ROI crop, belt-plane removal, flying pixels, voxel grid, clustering.
 
 Each stage is a function a test can call alone. The point stages take and return (N, 3) float64
 arrays (or indices into them); segment_image works on the depth image, where mixed pixels,
@@ -72,6 +72,44 @@ def dense_returns(
     keep = np.zeros(len(pixels), dtype=bool)
     keep[valid] = core.ravel()[pixels[valid]]
     return keep
+
+
+def supported_returns(
+    pixels: np.ndarray, depth: np.ndarray, tol_mm: float, min_neighbours: int = 2, slope_mm: float = 20.0
+) -> np.ndarray:
+    """Which returns (flat pixel indices into depth, -1 = none) a surface supports: at least
+    `min_neighbours` of their 8 image neighbours lie within tol_mm of their own depth, or along
+    one of the 4 directions through the pixel its depth lies between its two neighbours' (within
+    tol_mm, those no more than slope_mm apart).
+
+    A flying pixel (a decoding error anywhere along its ray) stands alone in depth among its
+    neighbours. A surface's return has neighbours at its depth, even on a one-pixel line along an
+    edge; on a wall seen at a grazing angle the depth changes by several mm a pixel, but steadily,
+    so each return lies between the ones beside it (without that, the wall of a standing bracket
+    went and its flange and base fell into two clusters). The image finds these with 8 lookups per
+    return, where open3d's statistical filter on the voxels (k = 16 nearest in 3D) took 7-17 ms.
+    """
+    h, w = depth.shape
+    flat = depth.ravel()
+    valid = pixels >= 0
+    v, u = np.divmod(np.where(valid, pixels, 0), w)
+    z = flat[np.where(valid, pixels, 0)]
+
+    def neighbour(dv: int, du: int) -> np.ndarray:
+        vq, uq = v + dv, u + du
+        inside = (vq >= 0) & (vq < h) & (uq >= 0) & (uq < w)
+        return np.where(inside, flat[np.where(inside, vq * w + uq, 0)], np.nan)
+
+    count = np.zeros(len(pixels), dtype=np.int8)
+    between = np.zeros(len(pixels), dtype=bool)
+    with np.errstate(invalid="ignore"):
+        for dv, du in ((0, 1), (1, 0), (1, 1), (1, -1)):
+            a, b = neighbour(-dv, -du), neighbour(dv, du)
+            count += np.abs(a - z) < tol_mm
+            count += np.abs(b - z) < tol_mm
+            lo, hi = np.fmin(a, b), np.fmax(a, b)
+            between |= (z >= lo - tol_mm) & (z <= hi + tol_mm) & (hi - lo <= slope_mm)
+    return valid & ((count >= min_neighbours) | between)
 
 
 def voxel_grid(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray]:

@@ -83,8 +83,6 @@ class DetectParams:
     min_cluster_points: int = 200  # in voxel_mm voxels, i.e. 200 mm^2 of footprint seen
     seed: int = 0
     # tuning; the defaults suit the demo cell. The recipe's acceptance thresholds are in ModelSpec.
-    outlier_neighbors: int = 16
-    outlier_std_ratio: float = 2.5
     plane_distance_mm: float = 1.5  # belt removal; also the smallest depth step taken as an edge
     plane_iterations: int = 400
     yaw_step_deg: float = 5.0

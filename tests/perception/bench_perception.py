@@ -92,7 +92,7 @@ def legacy_order(args, params) -> None:
         t.append(time.perf_counter())
         vox = preprocess.voxel_downsample(pts, params.voxel_mm)
         t.append(time.perf_counter())
-        vox = preprocess.remove_statistical_outliers(vox, params.outlier_neighbors, params.outlier_std_ratio)
+        vox = preprocess.remove_statistical_outliers(vox)
         t.append(time.perf_counter())
         plane = preprocess.fit_plane(vox, params.plane_distance_mm, params.seed, params.plane_iterations)
         left = preprocess.remove_plane(vox, plane, params.plane_distance_mm)

@@ -95,6 +95,34 @@ def test_scattered_belt_returns_are_dropped_and_a_solid_part_kept_whole(seed):
     assert not keep[pixels == -1].any()
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_flying_pixels_are_dropped_and_a_one_pixel_edge_line_kept(seed):
+    """A part top (0.5 mm noise), a one-pixel line, a one-pixel wall seen at a grazing angle, and 2 %
+    of the returns thrown anywhere within +-15 % along their rays (the sensor model's flying pixels)."""
+    rng = np.random.default_rng(seed)
+    h, w = 120, 160
+    depth = np.full((h, w), np.nan)
+    depth[30:90, 40:120] = 600.0 + rng.normal(0, 0.5, (60, 80))
+    depth[15, 40:120] = 600.0 + rng.normal(0, 0.5, 80)  # a line apart: neighbours only along it
+    # a wall seen at a grazing angle, one pixel high: 6 mm deeper each pixel, steadily
+    depth[105, 40:60] = 600.0 + 6.0 * np.arange(20) + rng.normal(0, 0.5, 20)
+    returns = np.flatnonzero(np.isfinite(depth))
+    flying = rng.choice(returns, int(0.02 * len(returns)), replace=False)
+    depth.ravel()[flying] *= rng.choice([-1, 1], len(flying)) * rng.uniform(0.02, 0.15, len(flying)) + 1.0
+    keep = preprocess.supported_returns(np.r_[returns, -1], depth, 3.0)
+    assert not keep[-1]  # no pixel, no return
+    kept = set(returns[keep[:-1]].tolist())
+    assert len(kept & set(flying.tolist())) <= 0.05 * len(flying)
+    surface = np.setdiff1d(returns, flying)
+    assert len(kept & set(surface.tolist())) >= 0.995 * len(surface)
+    line = np.arange(15 * w + 41, 15 * w + 119)  # its two ends have one neighbour
+    intact = line[~np.isin(line, flying) & ~np.isin(line - 1, flying) & ~np.isin(line + 1, flying)]
+    assert len(intact) > 60 and set(intact.tolist()) <= kept
+    wall = np.arange(105 * w + 41, 105 * w + 59)
+    wall = wall[~np.isin(wall, flying) & ~np.isin(wall - 1, flying) & ~np.isin(wall + 1, flying)]
+    assert len(wall) > 10 and set(wall.tolist()) <= kept
+
+
 def test_expected_plane_guards_against_a_large_part_top():
     # the largest plane in view is a part's top, 20 mm above the belt: RANSAC finds it
     top = grid(300, 600, -150, 150, 20.0)
