@@ -109,12 +109,14 @@ def test_a_flange_top_merged_with_a_distractor_does_not_hide_the_bracket(holder)
     assert outcomes.count("success") == len(scene.parts), outcomes
 
 
-def test_a_fragment_joined_with_a_distractors_segment_is_found_and_the_distractor_left_over(holder):
-    """A bracket on its back comes apart into two segments (its flange, and its base with a
-    touching distractor's top in it). Neither verifies alone; joined, the bracket verifies but
-    explains only four fifths of the union. It is accepted because it claims most of each
-    fragment, and what it leaves (the distractor) is matched again and rejected."""
-    scene = pb.make_scene(40, "clutter", holder, "stereo", seed=0)
+@pytest.mark.parametrize(("profile", "index"), [("stereo", 3), ("structured_light", 29)])
+def test_a_fragment_joined_with_a_distractors_segment_is_found_and_the_distractor_left_over(holder, profile, index):
+    """A part comes apart into two segments, one of them shared with a touching distractor's top.
+    The part is found all the same, and nothing is accepted wrong. (Stereo scene 40 showed this
+    until flying pixels were dropped in the image: the wall of that bracket now holds its flange
+    and base together. Of seed 0's 50 scenes, 6 show it in stereo and 6 in structured light;
+    one of each is checked here.)"""
+    scene = pb.make_scene(index, "clutter", holder, profile, seed=0)
     ids = scene.object_ids.ravel()
     distractors = {int(i) for i in ids if i >= 1000}
     segments = _segments(scene, holder)
@@ -126,6 +128,29 @@ def test_a_fragment_joined_with_a_distractors_segment_is_found_and_the_distracto
     outcomes = dict(zip([t.object_id for t in scene.parts], _outcomes(scene, holder), strict=True))
     assert "accepted_wrong" not in outcomes.values(), outcomes
     assert all(outcomes[t.object_id] == "success" for t in split), outcomes
+
+
+def test_fragments_joined_into_a_part_that_leaves_a_distractor_over_are_accepted(holder, monkeypatch):
+    """Two rejected fragments joined: the bracket verifies on the union but explains only part of
+    it, and is accepted because it claims most of each fragment; what it leaves over (a touching
+    distractor's top) is matched again and rejected (stereo, seed 0 scene 40)."""
+    from perception import detect as det
+
+    explained_both = []
+    original = det._FrameMatcher._explains_both
+
+    def recorded(self, *args):
+        explained_both.append(original(self, *args))
+        return explained_both[-1]
+
+    monkeypatch.setattr(det._FrameMatcher, "_explains_both", recorded)
+    scene = pb.make_scene(40, "clutter", holder, "stereo", seed=0)
+    result = detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS)
+    assert any(explained_both), "precondition: a part is accepted on two joined fragments it explains"
+    score = pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections], holder)
+    outcomes = [outcome for _, outcome, *_ in score["per_part"]]
+    assert outcomes.count("success") == len(scene.parts), outcomes
+    assert score["false_positives"] == 0 and score["distractors_accepted"] == 0
 
 
 def test_two_parts_no_cut_separates_are_carved_apart_by_the_near_miss_silhouette(holder):
