@@ -18,7 +18,7 @@ import numpy as np
 
 from cell.config import CellConfig, Recipe
 from drivers.types import PointCloudFrame
-from perception.detect import DetectParams, detect
+from perception.detect import DetectParams, detect, prepare_models
 from perception.models import ModelSpec, load_model
 from perception.types import Camera
 
@@ -59,6 +59,7 @@ class Vision:
         cache_dir = Path(config.perception.cache_dir)
         started = time.perf_counter()
         self.models = [load_model(model_spec(r), cache_dir) for r in config.recipes.values()]
+        prepare_models(self.models)
         self.model_prep_ms = (time.perf_counter() - started) * 1000.0
         self.T_base_camera = config.frames.T_base_camera.matrix()
         p = config.perception

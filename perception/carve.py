@@ -61,6 +61,11 @@ def _footprint(xy: np.ndarray, yaw: float) -> _Footprint:
     return _Footprint(solid, filled & ~solid, carve, int(solid.sum()))
 
 
+def prepare(model: PartModel) -> None:
+    """Build the model's footprints now (model preparation), not on the first frame that carves."""
+    _batches(model)
+
+
 def _batches(model: PartModel) -> list[_Batch]:
     """The model's top-view footprints for every resting pose and yaw step, built once per model."""
     key = ("carve_batches", CELL_MM, YAW_STEP_DEG)

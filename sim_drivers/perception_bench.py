@@ -63,7 +63,14 @@ import trimesh
 from scipy.spatial import ConvexHull
 
 from drivers.types import CameraIntrinsics
-from perception.detect import AMBIGUOUS, OVERSIZE_RATIO, detect, segment_scene, verify_known_pose
+from perception.detect import (
+    AMBIGUOUS,
+    OVERSIZE_RATIO,
+    detect,
+    prepare_models,
+    segment_scene,
+    verify_known_pose,
+)
 from perception.geometry import (
     OPEN3D_RANDOM,
     invert,
@@ -170,6 +177,7 @@ class _Models:
         if len(set(names)) != len(names):
             raise BenchError(f"two models share a name: {names}")
         self.models: list[PartModel] = [load_model(s, cache_dir) for s in specs]
+        prepare_models(self.models)
         self.by_name = {m.name: m for m in self.models}
         self.meshes = {m.name: (np.asarray(m.vertices), np.asarray(m.triangles)) for m in self.models}
         self.centroid = {m.name: np.asarray(m.points).mean(axis=0) for m in self.models}

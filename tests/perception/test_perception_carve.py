@@ -58,3 +58,26 @@ def test_of_tied_offsets_the_middle_one_is_taken():
     assert carve._middle_of_best(explained) == (2, 5)
     explained[0, 0] = 8.0
     assert carve._middle_of_best(explained) == (0, 0)
+
+
+def test_prepared_models_carve_their_first_frame_without_building_footprints(model_cache, monkeypatch):
+    """Model preparation builds the footprints, so the first cluttered frame does not pay for them."""
+    from perception_scenes import REPO
+
+    from cell.config_loader import load_recipe
+    from cell.vision import model_spec
+    from perception.detect import prepare_models
+    from perception.models import load_model
+
+    models = [load_model(model_spec(load_recipe(p)), model_cache)
+              for p in sorted((REPO / "configs" / "parts").glob("*.yaml"))]
+    for m in models:
+        m.runtime.pop(("carve_batches", carve.CELL_MM, carve.YAW_STEP_DEG), None)
+    prepare_models(models)
+
+    def built(*_args):
+        raise AssertionError("a footprint was built on a frame")
+
+    monkeypatch.setattr(carve, "_footprint", built)
+    for m in models:
+        assert len(carve._batches(m)) == len(m.stable_poses)
