@@ -95,19 +95,20 @@ class _Placement:
     offset: tuple[int, int]  # footprint cell (0, 0) sits on this raster cell
 
 
-def _explained(
-    occupied_spectrum: np.ndarray, shape: tuple[int, int], kernels: np.ndarray, spectra: np.ndarray | None = None
-) -> np.ndarray:
+def _kernel_spectra(kernels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The kernels' rfft2 at the raster's shape (padding them with zeros)."""
+    return fft.rfft2(kernels, s=shape, axes=(1, 2), workers=2)
+
+
+def _explained(occupied_spectrum: np.ndarray, shape: tuple[int, int], kernel_spectra: np.ndarray) -> np.ndarray:
     """(yaws, H, W) cells explained (solid over occupied minus holes over occupied) with each
-    kernel's cell (0, 0) on each raster cell. spectra: the kernels' rfft2 at `shape`, if known.
+    kernel's cell (0, 0) on each raster cell; kernel_spectra from _kernel_spectra at `shape`.
 
     Circular correlation at the raster's own size: for an offset where the footprint lies wholly
     inside the raster (the only ones read), no index wraps. Solid and holes in one signed kernel,
     as the correlation is linear; the counts are whole, so rounding removes the FFT's noise.
     """
-    if spectra is None:
-        spectra = fft.rfft2(kernels, s=shape, axes=(1, 2), workers=2)  # (crops only zeros of the padding)
-    corr = fft.irfft2(occupied_spectrum[None] * np.conj(spectra), s=shape, axes=(1, 2), workers=2)
+    corr = fft.irfft2(occupied_spectrum[None] * np.conj(kernel_spectra), s=shape, axes=(1, 2), workers=2)
     return np.rint(corr)
 
 
@@ -139,12 +140,11 @@ def _best_placement(
         for batch in _batches(model):
             if id(batch) not in spectra:
                 fits = [k for k, fp in enumerate(batch.footprints) if fp.solid.shape[0] <= h and fp.solid.shape[1] <= w]
-                kernels = batch.kernels[fits]
-                spectra[id(batch)] = (fits, fft.rfft2(kernels, s=(h, w), axes=(1, 2), workers=2) if fits else None)
+                spectra[id(batch)] = (fits, _kernel_spectra(batch.kernels[fits], (h, w)) if fits else None)
             fits, kernel_spectra = spectra[id(batch)]
             if not fits:
                 continue
-            explained = _explained(spectrum, (h, w), batch.kernels[fits], kernel_spectra)
+            explained = _explained(spectrum, (h, w), kernel_spectra)
             for e, k in zip(explained, fits, strict=True):
                 fp = batch.footprints[k]
                 valid = e[: h - fp.solid.shape[0] + 1, : w - fp.solid.shape[1] + 1]  # footprint wholly inside

@@ -177,7 +177,6 @@ class _Models:
         if len(set(names)) != len(names):
             raise BenchError(f"two models share a name: {names}")
         self.models: list[PartModel] = [load_model(s, cache_dir) for s in specs]
-        prepare_models(self.models)
         self.by_name = {m.name: m for m in self.models}
         self.meshes = {m.name: (np.asarray(m.vertices), np.asarray(m.triangles)) for m in self.models}
         self.centroid = {m.name: np.asarray(m.points).mean(axis=0) for m in self.models}
@@ -540,6 +539,7 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
         raise BenchError("no part models given")
     t_models = time.perf_counter()
     models = _Models(config.specs, config.cache_dir)
+    prepare_models(models.models)
     model_ms = (time.perf_counter() - t_models) * 1e3
     rows: dict[str, list[dict]] = {m: [] for m in METHODS}
     failures: dict[str, list[dict]] = {m: [] for m in METHODS}

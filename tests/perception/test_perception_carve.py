@@ -31,7 +31,8 @@ def test_the_batched_correlation_is_the_sum_over_each_footprint(seed, raster):
     for k, (a, b) in enumerate(sizes):
         batch[k, :a, :b] = np.where(rng.random((a, b)) < 0.2, -1.0, 1.0)
     fits = [k for k, (a, b) in enumerate(sizes) if a <= raster[0] and b <= raster[1]]
-    explained = carve._explained(np.fft.rfft2(occupied), occupied.shape, batch[fits])
+    explained = carve._explained(np.fft.rfft2(occupied), occupied.shape,
+                                 carve._kernel_spectra(batch[fits], occupied.shape))
     for e, k in zip(explained, fits, strict=True):
         a, b = sizes[k]
         expected = _brute_explained(occupied, batch[k, :a, :b])
