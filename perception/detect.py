@@ -26,7 +26,7 @@ from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError
 
 from perception import carve, coarse, fine, preprocess, smear, sweep, verify
-from perception.geometry import canonical_pose, invert, transform_points
+from perception.geometry import canonical_pose, invert, rotation_angle, transform_points
 from perception.models import mesh_scene, near_symmetries
 from perception.types import (
     Camera,
@@ -49,6 +49,10 @@ FINE_GATES = (2.0, 1.0)
 FAST_GATES = QUICK_GATES + FINE_GATES[-1:]
 FINE_TRIES = 2  # accepted quick poses given the full refinement, best first
 SAME_POSE_MM, SAME_POSE_DEG = 1.0, 1.0
+# The fit through the smear (_FrameMatcher._polish_accepted) moved the normal path's poses of
+# time-of-flight brackets by up to 0.85 mm and 0.8 deg, towards the truth (bench seeds 0 and 2,
+# clutter); a move beyond this is a disagreement, not a polish
+POLISH_AGREE_MM, POLISH_AGREE_DEG = 1.5, 1.5
 OVERSIZE_RATIO = 1.3  # a footprint beyond 1.3 x the largest model diameter cannot be one part
 FLYING_PIXEL_TOL = 2.0  # a return's neighbours agree with it within this many belt-removal distances
 NOISY_SENSOR_MM, NOISY_SMOOTH_PX = 1.0, 5  # depth noise above which segments are classified smoothed
@@ -775,6 +779,47 @@ class _FrameMatcher:
                 continue  # a fragment of a part already found (a flange seen apart from its base)
             queue[0:0] = self._match(work)
         self.rejected = [r for r in self.rejected if _share_claimed(r[0].pixels, self.claimed) < CLAIMED_SHARE]
+        self._polish_accepted()
+
+    def _polish_accepted(self) -> None:
+        """On a sensor that smears tall steps, every part the normal path accepted is fitted once
+        more through the smear (smear.polish). The polished pose replaces the normal fit's where
+        the prediction explains the part (smear.judge) and lies within POLISH_AGREE of it; farther
+        than that the outline and the smeared heights disagree about where the part is, and it is
+        rejected (a re-scan), since either may be the wrong one."""
+        frame = _smear_frame(self.depth, self.camera, self.T_base_camera, self.seg)
+        if frame is None:
+            return
+        t = time.perf_counter()
+        kept = []
+        for segment, best, ms in self.accepted:
+            polished = best if best.source == smear.SOURCE else self._polished(segment, best, frame)
+            if polished.verdict.accepted:
+                kept.append((segment, polished, ms))
+            else:
+                self.rejected.append((segment, [polished], ms))
+        self.accepted = kept
+        self.timings["polish"] += (time.perf_counter() - t) * 1e3
+
+    def _polished(self, segment: SceneSegment, best: Candidate, frame: smear.Frame) -> Candidate:
+        f = smear.polish(best.model, best.T_base_part, frame, _others(self.labels, segment))
+        if f is None or smear.judge(f.scores, frame.noise_mm):
+            return best  # not a part the smear judges, or one its prediction does not explain
+        # the part's centroid, not its origin: a CAD file may put the origin anywhere
+        centroid = best.model.points.mean(axis=0)[None]
+        shift_mm = float(np.linalg.norm(transform_points(f.T_base_part, centroid)
+                                        - transform_points(best.T_base_part, centroid)))
+        turn_deg = float(np.degrees(rotation_angle(best.T_base_part[:3, :3].T @ f.T_base_part[:3, :3])))
+        scores = {**best.verdict.scores, "polish_shift_mm": shift_mm, "polish_turn_deg": turn_deg,
+                  "smear_inlier_ratio": f.scores["smear_inlier_ratio"]}
+        if shift_mm > POLISH_AGREE_MM or turn_deg > POLISH_AGREE_DEG:
+            reason = (f"outline and smeared heights disagree: the fit through the smear moved the part "
+                      f"{shift_mm:.2f} mm and {turn_deg:.2f} deg (at most {POLISH_AGREE_MM} mm and "
+                      f"{POLISH_AGREE_DEG} deg)")
+            return Candidate(best.model, best.T_base_part, verify.Verdict(False, reason, scores, best.verdict.rendering),
+                             best.source, best.refinement)
+        return Candidate(best.model, f.T_base_part, verify.Verdict(True, best.verdict.reason, scores,
+                                                                    best.verdict.rendering), best.source, best.refinement)
 
     def _match(self, work: _Work) -> list[_Work]:
         """Match one segment; returns the work it gives rise to."""
@@ -1032,7 +1077,7 @@ def detect(
                         models)
     timings = {k: 0.0 for k in ("crop", "plane", "outliers", "voxel", "cluster", "segment", "noise")}
     timings.update(seg.timings_ms)
-    for k in ("features", "coarse", "fine", "verify", "disambiguate", "claim", "smear", "sweep"):
+    for k in ("features", "coarse", "fine", "verify", "disambiguate", "claim", "smear", "sweep", "polish"):
         timings[k] = 0.0
     matcher = _FrameMatcher(seg, depth, camera, T_base_camera, models, params, timings)
     matcher.run()

@@ -441,6 +441,30 @@ def known_pose(
     return None if outcome is None else outcome.verdict
 
 
+def polish(
+    model: PartModel,
+    T_base_part: np.ndarray,
+    frame: Frame,
+    blocked: np.ndarray | None = None,
+) -> SmearFit | None:
+    """A pose the normal path accepted, fitted once more through the smear (shift across the belt,
+    turn about its normal, blur width; height and tilt from the face it lies on). None where this
+    path does not judge the part (too little of it tall, or out of the image).
+
+    The normal fit takes the outline where the smear crosses half the step, which is right for a
+    clean step from the belt. In time-of-flight clutter its biggest errors came from the low steps
+    beside tall ones (a bracket's 5 mm base next to its 40 mm flange: the base's outline frays by
+    the noise over a few millimetres and turns the fit about the flange). Measured on the 12
+    brackets of bench seeds 0 and 2 whose normal fit was 0.6-0.86 deg or 0.8-0.92 mm off, the
+    polish brought them to 0.04-0.27 deg and 0.04-0.54 mm: the prediction through the blur uses
+    every return the step smears, the outline only the crossing."""
+    sigma0 = first_sigma_px(frame.edge_band_px)
+    scene = _scene_for(model, T_base_part, frame, sigma0, blocked)
+    if scene is None:
+        return None
+    return fit(model, T_base_part, scene, sigma0)
+
+
 def _scene_for(model: PartModel, T: np.ndarray, frame: Frame, sigma0: float, blocked) -> _Scene | None:
     """The window around the model at T, or None if the part is not one this path can judge."""
     window = window_for(model, T, frame.camera, frame.T_base_camera, sigma0)

@@ -5,15 +5,17 @@ What it must never do is accept a wrong pose, a wrong part or a distractor."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
-from perception_scenes import REPO, bench_outcomes, box_object
+from perception_scenes import REPO, bench_outcomes, box_object, demo_scene
 
 from cell.config_loader import load_recipe
 from cell.vision import model_spec
 from perception import detect as D
 from perception import smear
-from perception.geometry import pose, rotation_about, transform_points
+from perception.geometry import pose, pose_error, rotation_about, transform_points
 from sim_drivers import perception_bench as pb
 from sim_drivers.sensor_model import PROFILES, SceneObject, render_frame
 
@@ -247,3 +249,93 @@ def test_a_standing_bracket_in_two_fragments_is_found_joined(holder):
     assert outcomes[truth.object_id] == "success", [r.reason for r in result.rejections]
     assert "accepted_wrong" not in outcomes.values()
     assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+
+
+def _lying_bracket(holder, seed: int):
+    """A time-of-flight frame of a bracket lying on its base at the station, alone, segmented."""
+    scene = demo_scene(BRACKET, seed, "tof", neighbours=False)
+    largest = max(m.diameter for m in holder.models)
+    seg = D.segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT,
+                          D.OVERSIZE_RATIO * largest, holder.models)
+    ids = scene.object_id.ravel()
+    segment = max(seg.segments, key=lambda s: int((ids[s.pixels] == 1).sum()))
+    blocked = D._others(D._foreground_labels(seg.segments, scene.depth.shape), segment)
+    return scene, D._smear_frame(np.asarray(scene.depth, float), pb.CAMERA, pb.T_BASE_CAMERA, seg), blocked
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_polish_brings_a_lying_brackets_pose_in_through_the_smear(holder, seed):
+    """smear.polish from a pose 1.2 deg and 1.1 mm off (beyond what the normal fit's worst
+    time-of-flight brackets were off) ends within 0.2 mm / 0.2 deg of the truth, as it does from
+    the truth, and the prediction there explains the part."""
+    scene, frame, blocked = _lying_bracket(holder, seed)
+    model = holder.by_name[BRACKET]
+    T = scene.T_base_part
+    centre = transform_points(T, model.points.mean(axis=0)[None])[0]
+    start = T.copy()
+    R = rotation_about((0, 0, 1), np.radians(-1.2))[:3, :3]
+    start[:3, :3] = R @ T[:3, :3]
+    start[:3, 3] = R @ (T[:3, 3] - centre) + centre + np.array([-1.0, 0.5, 0.0])
+    assert pose_error(start, T, model.symmetry_group)[1] > 1.1, "precondition: the start is off"
+    off = smear.polish(model, start, frame, blocked)
+    on = smear.polish(model, T, frame, blocked)
+    assert smear.judge(off.scores, frame.noise_mm) == []
+    t_err, r_err = pose_error(off.T_base_part, T, model.symmetry_group)
+    assert t_err < 0.2 and r_err < 0.2
+    # the minimum itself lies there, not only where this start ends (the cost is flat to ~0.05 deg
+    # in the turn, so the two ends differ by that much)
+    assert all(e < 0.2 for e in pose_error(on.T_base_part, T, model.symmetry_group))
+
+
+@pytest.mark.parametrize("seed, index, calibrated_belt", [(0, 32, False), (2, 17, True)])
+def test_a_brackets_pose_the_outline_fit_gets_wrong_is_polished(holder, monkeypatch, seed, index, calibrated_belt):
+    """Time-of-flight clutter. Seed 0, scene 32: the normal fit turns a bracket lying on its base
+    0.86 deg about the vertical (the outline of its 5 mm base frays by the noise, and the fit
+    follows it). Seed 2, scene 17: a bracket standing among blanks, held almost only by its outline;
+    with the belt exactly where calibration puts it (instead of the frame's RANSAC plane, 0.2 deg
+    off there), the normal fit accepts it 1.04 deg off, a wrong pose. Polished through the smear,
+    each comes within 0.3 mm / 0.3 deg, and every part is found."""
+    scene = pb.make_scene(index, "clutter", holder, "tof", seed)
+    if calibrated_belt:
+        fitted = D.segment_scene
+        monkeypatch.setattr(D, "segment_scene", lambda *a, **k: dataclasses.replace(fitted(*a, **k), plane=pb.BELT))
+    (truth,) = [t for t in scene.parts if t.name == BRACKET]
+
+    def bracket(result):
+        (found,) = [d for d in result.detections if d.part_name == BRACKET]
+        return found, pose_error(found.T_base_part, truth.T_base_object, holder.by_name[BRACKET].symmetry_group)
+
+    with monkeypatch.context() as m:
+        m.setattr(D._FrameMatcher, "_polish_accepted", lambda self: None)
+        before, _, _ = bench_outcomes(scene, holder, seed)
+    assert bracket(before)[1][1] > 0.8, "precondition: the outline fit is off"
+    result, scored, outcomes = bench_outcomes(scene, holder, seed)
+    found, (t_err, r_err) = bracket(result)
+    assert "polish_shift_mm" in found.scores
+    assert r_err < 0.3 and t_err < 0.3
+    assert set(outcomes.values()) == {"success"}
+    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+
+
+def test_a_polish_that_moves_the_part_far_rejects_it(holder, monkeypatch):
+    """Where the fit through the smear ends farther from the normal fit than POLISH_AGREE, the two
+    disagree about where the part is: rejected with that reason, never reported at either pose."""
+    scene = demo_scene(BRACKET, 0, "tof", neighbours=False)
+    params = pb.DETECT_PARAMS
+    found = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, params,
+                     expected_plane=pb.BELT)
+    assert [d.part_name for d in found.detections] == [BRACKET], "precondition: found"
+    assert "polish_shift_mm" in found.detections[0].scores
+    real = smear.polish
+
+    def pushed(model, T, frame, blocked=None):
+        f = real(model, T, frame, blocked)
+        moved = f.T_base_part.copy()
+        moved[:3, 3] += (D.POLISH_AGREE_MM + 0.5, 0.0, 0.0)
+        return dataclasses.replace(f, T_base_part=moved)
+
+    monkeypatch.setattr(smear, "polish", pushed)
+    result = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, params,
+                      expected_plane=pb.BELT)
+    assert result.detections == []
+    assert any(r.reason.startswith("outline and smeared heights disagree") for r in result.rejections)
