@@ -161,7 +161,7 @@ class _Scene:
         only where the model projects, the rays elsewhere miss it). The model's pixels are those
         where this differs from the backdrop (model_pixels)."""
         w = self.window
-        r = render_model(model, self.T_camera_base @ T_base_part, self.camera)
+        r = render_model(model, self.T_camera_base @ T_base_part, self.camera, incidence=False)
         sharp = self.backdrop.copy()
         if not r.depth.size:
             return sharp
@@ -360,7 +360,7 @@ def window_for(model: PartModel, T: np.ndarray, camera: Camera, T_base_camera: n
     """The window (clipped to the image) covering the model at T, grown by the blur's reach and
     room to move; None if too little of it is in the image."""
     margin = int(np.ceil(WINDOW_MARGIN_SIGMAS * SIGMA_RANGE * sigma0_px)) + WINDOW_MARGIN_PX
-    r = render_model(model, invert(T_base_camera) @ T, camera, margin_px=margin)
+    r = render_model(model, invert(T_base_camera) @ T, camera, margin_px=margin, incidence=False)
     if not r.depth.size:
         return None
     u0, v0 = max(r.u0, 0), max(r.v0, 0)

@@ -52,7 +52,7 @@ class Rendering:
     u0: int  # window origin in image pixels (may be negative: the model can leave the image)
     v0: int
     depth: np.ndarray  # (h, w) mm, inf where the model is not hit
-    cos_incidence: np.ndarray  # (h, w)
+    cos_incidence: np.ndarray | None  # (h, w); None when rendered for depth alone
 
 
 @dataclass(frozen=True)
@@ -82,10 +82,14 @@ class Limits:
     normal_limit_deg: float = 10.0  # a seen normal agrees within this
 
 
-def render_model(model: PartModel, T_camera_part: np.ndarray, camera: Camera, margin_px: int = 2) -> Rendering:
+def render_model(
+    model: PartModel, T_camera_part: np.ndarray, camera: Camera, margin_px: int = 2, incidence: bool = True
+) -> Rendering:
     """Raycast the mesh at T_camera_part through the camera's pixels covering its projection.
 
-    The window is not clipped to the image, so hits outside it measure truncation.
+    The window is not clipped to the image, so hits outside it measure truncation. incidence=False:
+    depth alone (the smeared fit renders ~9 times a part and never looks at the surface angle;
+    its normals were a sixth of each rendering).
     """
     lo, hi = model.vertices.min(axis=0), model.vertices.max(axis=0)
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
@@ -108,12 +112,14 @@ def render_model(model: PartModel, T_camera_part: np.ndarray, camera: Camera, ma
     rays[:, 3:] = d_cam @ T_part_camera[:3, :3].T  # rotation keeps |d|, so t_hit stays camera depth
     hit = mesh_scene(model).cast_rays(o3d.core.Tensor(rays))
     t = hit["t_hit"].numpy().astype(np.float64)
+    shape = (v1 - v0, u1 - u0)
+    if not incidence:
+        return Rendering(int(u0), int(v0), t.reshape(shape), None)
     nrm = hit["primitive_normals"].numpy().astype(np.float64)
     directions = rays[:, 3:].astype(np.float64)
     dn = np.linalg.norm(directions, axis=1)
     cos_inc = np.abs(np.einsum("ij,ij->i", nrm, directions)) / dn
     cos_inc[~np.isfinite(t)] = 0.0
-    shape = (v1 - v0, u1 - u0)
     return Rendering(int(u0), int(v0), t.reshape(shape), cos_inc.reshape(shape))
 
 
