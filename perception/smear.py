@@ -454,7 +454,7 @@ def polish(
     The normal fit takes the outline where the smear crosses half the step, which is right for a
     clean step from the belt. In time-of-flight clutter its biggest errors came from the low steps
     beside tall ones (a bracket's 5 mm base next to its 40 mm flange: the base's outline frays by
-    the noise over a few millimetres and turns the fit about the flange). Measured on the 12
+    the noise over a few millimetres and turns the fit about the flange). Measured on the 14
     brackets of bench seeds 0 and 2 whose normal fit was 0.6-0.86 deg or 0.8-0.92 mm off, the
     polish brought them to 0.04-0.27 deg and 0.04-0.54 mm: the prediction through the blur uses
     every return the step smears, the outline only the crossing."""
