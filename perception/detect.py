@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage
@@ -816,10 +816,8 @@ class _FrameMatcher:
             reason = (f"outline and smeared heights disagree: the fit through the smear moved the part "
                       f"{shift_mm:.2f} mm and {turn_deg:.2f} deg (at most {POLISH_AGREE_MM} mm and "
                       f"{POLISH_AGREE_DEG} deg)")
-            return Candidate(best.model, best.T_base_part, verify.Verdict(False, reason, scores, best.verdict.rendering),
-                             best.source, best.refinement)
-        return Candidate(best.model, f.T_base_part, verify.Verdict(True, best.verdict.reason, scores,
-                                                                    best.verdict.rendering), best.source, best.refinement)
+            return replace(best, verdict=replace(best.verdict, accepted=False, reason=reason, scores=scores))
+        return replace(best, T_base_part=f.T_base_part, verdict=replace(best.verdict, scores=scores))
 
     def _match(self, work: _Work) -> list[_Work]:
         """Match one segment; returns the work it gives rise to."""

@@ -40,15 +40,20 @@ def _on_its_side(holder, seed: int):
     raise AssertionError(f"no bracket on its side in 80 scenes of seed {seed}")
 
 
-def _segmented(scene, holder):
+def _segment_of(points_camera, depth, object_ids, object_id, holder):
+    """The frame's segmentation, the segment holding most of the object, and the other segments' pixels."""
     largest = max(m.diameter for m in holder.models)
-    seg = D.segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT,
+    seg = D.segment_scene(points_camera, depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT,
                           D.OVERSIZE_RATIO * largest, holder.models)
-    (truth,) = scene.parts
-    ids = scene.object_ids.ravel()
-    segment = max(seg.segments, key=lambda s: int((ids[s.pixels] == truth.object_id).sum()))
-    blocked = D._others(D._foreground_labels(seg.segments, scene.depth.shape), segment)
+    ids = object_ids.ravel()
+    segment = max(seg.segments, key=lambda s: int((ids[s.pixels] == object_id).sum()))
+    blocked = D._others(D._foreground_labels(seg.segments, depth.shape), segment)
     return seg, segment, blocked
+
+
+def _segmented(scene, holder):
+    (truth,) = scene.parts
+    return _segment_of(scene.points_camera, scene.depth, scene.object_ids, truth.object_id, holder)
 
 
 def _judge(holder, scene, T, model_name=BRACKET, blocked=None):
@@ -254,12 +259,7 @@ def test_a_standing_bracket_in_two_fragments_is_found_joined(holder):
 def _lying_bracket(holder, seed: int):
     """A time-of-flight frame of a bracket lying on its base at the station, alone, segmented."""
     scene = demo_scene(BRACKET, seed, "tof", neighbours=False)
-    largest = max(m.diameter for m in holder.models)
-    seg = D.segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT,
-                          D.OVERSIZE_RATIO * largest, holder.models)
-    ids = scene.object_id.ravel()
-    segment = max(seg.segments, key=lambda s: int((ids[s.pixels] == 1).sum()))
-    blocked = D._others(D._foreground_labels(seg.segments, scene.depth.shape), segment)
+    seg, _, blocked = _segment_of(scene.points_camera, scene.depth, scene.object_id, 1, holder)
     return scene, D._smear_frame(np.asarray(scene.depth, float), pb.CAMERA, pb.T_BASE_CAMERA, seg), blocked
 
 
