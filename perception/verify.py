@@ -26,11 +26,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from perception.fine import outline_sides, silhouette_edges
 from perception.geometry import invert, plane_depth, plane_in_camera, project, transform_points
-from perception.models import mesh_scene, nearest_rest_facet
+from perception.models import hull_points, mesh_scene, nearest_rest_facet
 from perception.preprocess import grown
 from perception.types import Camera, EdgeObservations, ModelSpec, PartModel, Plane
 
@@ -87,9 +87,11 @@ def render_model(
 ) -> Rendering:
     """Raycast the mesh at T_camera_part through the camera's pixels covering its projection.
 
-    The window is not clipped to the image, so hits outside it measure truncation. incidence=False:
-    depth alone (the smeared fit renders ~9 times a part and never looks at the surface angle;
-    its normals were a sixth of each rendering).
+    The window is not clipped to the image, so hits outside it measure truncation. Rays are cast
+    only through the pixels of the window that the model's convex hull covers (a ray elsewhere
+    cannot hit it): a 100 mm blank turned 45 deg fills half of its window. incidence=False: depth
+    alone (the smeared fit renders ~9 times a part and never looks at the surface angle; its
+    normals were a sixth of each rendering).
     """
     lo, hi = model.vertices.min(axis=0), model.vertices.max(axis=0)
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
@@ -102,25 +104,62 @@ def render_model(
     u1, v1 = np.minimum(np.ceil(uv.max(axis=0)).astype(int) + margin_px + 1, limit + [camera.width, camera.height])
     if u1 <= u0 or v1 <= v0:  # a wild hypothesis projecting far outside the image
         return Rendering(0, 0, np.full((0, 0), np.inf), np.zeros((0, 0)))
-    vv, uu = np.mgrid[v0:v1, u0:u1]
-    d_cam = np.stack(
-        [(uu.ravel() - camera.cx) / camera.fx, (vv.ravel() - camera.cy) / camera.fy, np.ones(uu.size)], axis=1
-    )
-    T_part_camera = invert(T_camera_part)
-    rays = np.empty((len(d_cam), 6), dtype=np.float32)
-    rays[:, :3] = T_part_camera[:3, 3]
-    rays[:, 3:] = d_cam @ T_part_camera[:3, :3].T  # rotation keeps |d|, so t_hit stays camera depth
+    shape = (int(v1 - v0), int(u1 - u0))
+    hull_uv = project(transform_points(T_camera_part, hull_points(model)), camera)
+    vv, uu = _covered_pixels(hull_uv, int(u0), int(v0), shape)
+    # the camera ray (x, y, 1) of each pixel, in the part frame (the rotation keeps its length, so
+    # t_hit stays camera depth)
+    d_cam = np.empty((len(uu), 3))
+    d_cam[:, 0] = (uu - camera.cx) / camera.fx
+    d_cam[:, 1] = (vv - camera.cy) / camera.fy
+    d_cam[:, 2] = 1.0
+    rays = np.empty((len(uu), 6), dtype=np.float32)
+    rays[:, :3] = invert(T_camera_part)[:3, 3]
+    rays[:, 3:] = d_cam @ T_camera_part[:3, :3]
     hit = mesh_scene(model).cast_rays(o3d.core.Tensor(rays))
-    t = hit["t_hit"].numpy().astype(np.float64)
-    shape = (v1 - v0, u1 - u0)
+    flat = (vv - v0) * shape[1] + (uu - u0)
+    depth = np.full(shape[0] * shape[1], np.inf)
+    depth[flat] = hit["t_hit"].numpy()
     if not incidence:
-        return Rendering(int(u0), int(v0), t.reshape(shape), None)
-    nrm = hit["primitive_normals"].numpy().astype(np.float64)
-    directions = rays[:, 3:].astype(np.float64)
-    dn = np.linalg.norm(directions, axis=1)
-    cos_inc = np.abs(np.einsum("ij,ij->i", nrm, directions)) / dn
-    cos_inc[~np.isfinite(t)] = 0.0
-    return Rendering(int(u0), int(v0), t.reshape(shape), cos_inc.reshape(shape))
+        return Rendering(int(u0), int(v0), depth.reshape(shape), None)
+    nrm = hit["primitive_normals"].numpy()
+    cos_inc = np.zeros(shape[0] * shape[1])
+    cos_inc[flat] = np.abs(np.einsum("ij,ij->i", nrm, rays[:, 3:], dtype=np.float64)) / np.linalg.norm(d_cam, axis=1)
+    cos_inc[~np.isfinite(depth)] = 0.0
+    return Rendering(int(u0), int(v0), depth.reshape(shape), cos_inc.reshape(shape))
+
+
+def _covered_pixels(hull_uv: np.ndarray, u0: int, v0: int, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(v, u) of the window pixels whose centres lie within a pixel of the convex hull of the
+    projected points hull_uv ((K, 2)); every pixel of the window where that hull is degenerate
+    (a plate seen exactly edge-on)."""
+    h, w = shape
+    rows = np.arange(v0, v0 + h, dtype=np.float64)
+    try:
+        polygon = hull_uv[ConvexHull(hull_uv).vertices]
+    except QhullError:
+        polygon = None
+    if polygon is None:
+        lo_u, hi_u = np.full(h, float(u0)), np.full(h, float(u0 + w - 1))
+    else:
+        a, b = polygon, np.roll(polygon, -1, axis=0)
+        dy = b[:, 1] - a[:, 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (rows[:, None] - a[None, :, 1]) / dy[None]
+        on_edge = (s >= 0.0) & (s <= 1.0) & (dy[None] != 0.0)
+        x = a[None, :, 0] + s * (b[None, :, 0] - a[None, :, 0])
+        lo_u = np.where(on_edge, x, np.inf).min(axis=1)
+        hi_u = np.where(on_edge, x, -np.inf).max(axis=1)
+        # a pixel of margin all round (rays and projection round differently), rows included
+        lo_u = np.minimum(lo_u, np.minimum(np.r_[np.inf, lo_u[:-1]], np.r_[lo_u[1:], np.inf])) - 1.0
+        hi_u = np.maximum(hi_u, np.maximum(np.r_[-np.inf, hi_u[:-1]], np.r_[hi_u[1:], -np.inf])) + 1.0
+    first = np.clip(np.ceil(np.where(np.isfinite(lo_u), lo_u, u0 + w)), u0, u0 + w).astype(int)
+    end = np.clip(np.floor(np.where(np.isfinite(hi_u), hi_u, u0 - 1)) + 1, u0, u0 + w).astype(int)
+    counts = np.maximum(end - first, 0)
+    starts = np.cumsum(counts) - counts
+    vv = np.repeat(np.arange(v0, v0 + h), counts)
+    uu = np.arange(int(counts.sum())) - np.repeat(starts - first, counts)
+    return vv, uu
 
 
 def compare_depth(

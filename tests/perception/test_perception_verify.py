@@ -305,3 +305,59 @@ def test_outline_coverage_weighs_an_edges_depth_less_than_its_place_in_the_image
     assert coverage(e) == pytest.approx(1.0)
     assert coverage(e + 1.2 * ray) == pytest.approx(1.0)  # 1.2 mm deeper along the ray: the same edge
     assert coverage(e + 1.5 * m) < 0.1  # 1.5 mm across it in the image: not the outline
+
+
+def _rendered_everywhere(model, T_camera_part, camera, window):
+    """The reference render_model's rays skip: every pixel of the window cast."""
+    import open3d as o3d
+
+    from perception.geometry import invert
+    from perception.models import mesh_scene
+
+    (v0, u0), (h, w) = window
+    vv, uu = np.mgrid[v0 : v0 + h, u0 : u0 + w]
+    d_cam = np.stack([(uu.ravel() - camera.cx) / camera.fx, (vv.ravel() - camera.cy) / camera.fy,
+                      np.ones(uu.size)], axis=1)
+    T_part_camera = invert(T_camera_part)
+    rays = np.empty((len(d_cam), 6), dtype=np.float32)
+    rays[:, :3] = T_part_camera[:3, 3]
+    rays[:, 3:] = d_cam @ T_part_camera[:3, :3].T
+    return mesh_scene(model).cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(h, w)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_rendering_casts_only_where_the_hull_is_and_misses_nothing(models, seed):
+    """render_model casts rays only through the pixels the model's convex hull covers: over random
+    views of both demo parts (turned every way, partly out of the image) its depth is the same as
+    casting every pixel of its window."""
+    from perception.geometry import se3_exp
+    from perception.verify import render_model
+
+    rng = np.random.default_rng(seed)
+    for name in (BLANK.name, BRACKET.name):
+        for _ in range(15):
+            T = np.eye(4)
+            T[:3, :3] = se3_exp(np.r_[rng.normal(size=3) * 1.5, 0.0, 0.0, 0.0])[:3, :3]
+            T[:3, 3] = [rng.uniform(-250, 250), rng.uniform(-200, 200), rng.uniform(350, 800)]
+            r = render_model(models[name], T, CAMERA, incidence=False)
+            ref = _rendered_everywhere(models[name], T, CAMERA, ((r.v0, r.u0), r.depth.shape))
+            assert np.isfinite(r.depth).sum() > 100
+            np.testing.assert_array_equal(np.isfinite(r.depth), np.isfinite(ref))
+            hit = np.isfinite(ref)
+            np.testing.assert_allclose(r.depth[hit], ref[hit], atol=1e-9)
+
+
+def test_a_blank_turned_on_the_belt_casts_little_more_than_its_own_pixels(models):
+    """A 100 mm blank turned 45 deg under the camera fills half of its window: the rays go
+    through the pixels its hull covers (plus a pixel all round), not through the whole window."""
+    from perception.geometry import invert, project, transform_points
+    from perception.models import hull_points
+    from perception.verify import _covered_pixels, render_model
+
+    T = invert(T_BASE_CAMERA) @ pose(rotation_about((0, 0, 1), np.radians(45.0)), (450.0, 0.0, 0.0))
+    r = render_model(models[BLANK.name], T, CAMERA)
+    hull_uv = project(transform_points(T, hull_points(models[BLANK.name])), CAMERA)
+    vv, _ = _covered_pixels(hull_uv, r.u0, r.v0, r.depth.shape)
+    hit = int(np.isfinite(r.depth).sum())
+    assert hit <= len(vv) < 1.1 * hit
+    assert len(vv) < 0.6 * r.depth.size
