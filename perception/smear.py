@@ -35,7 +35,7 @@ from perception.geometry import (
 from perception.models import near_symmetries, nearest_rest_facet, rest_facet_normals
 from perception.preprocess import grown
 from perception.types import Camera, PartModel, Plane
-from perception.verify import AMBIGUOUS, Verdict, render_model
+from perception.verify import AMBIGUOUS, Verdict, render_model, render_window
 
 # The smear's 20-80 % rise spans 1.683 sigma of a Gaussian (2 x 0.8416): the edge band measured
 # at tall steps (preprocess.estimate_edge_band_px, one pixel plus that rise) gives the first sigma.
@@ -360,11 +360,12 @@ def window_for(model: PartModel, T: np.ndarray, camera: Camera, T_base_camera: n
     """The window (clipped to the image) covering the model at T, grown by the blur's reach and
     room to move; None if too little of it is in the image."""
     margin = int(np.ceil(WINDOW_MARGIN_SIGMAS * SIGMA_RANGE * sigma0_px)) + WINDOW_MARGIN_PX
-    r = render_model(model, invert(T_base_camera) @ T, camera, margin_px=margin, incidence=False)
-    if not r.depth.size:
+    rendered = render_window(model, invert(T_base_camera) @ T, camera, margin_px=margin)
+    if rendered is None:
         return None
-    u0, v0 = max(r.u0, 0), max(r.v0, 0)
-    u1, v1 = min(r.u0 + r.depth.shape[1], camera.width), min(r.v0 + r.depth.shape[0], camera.height)
+    ru0, rv0, (h, w) = rendered
+    u0, v0 = max(ru0, 0), max(rv0, 0)
+    u1, v1 = min(ru0 + w, camera.width), min(rv0 + h, camera.height)
     if u1 - u0 < 8 or v1 - v0 < 8:
         return None
     return Window(u0, v0, u1, v1)

@@ -82,6 +82,26 @@ class Limits:
     normal_limit_deg: float = 10.0  # a seen normal agrees within this
 
 
+def render_window(
+    model: PartModel, T_camera_part: np.ndarray, camera: Camera, margin_px: int = 2
+) -> tuple[int, int, tuple[int, int]] | None:
+    """The window render_model renders in: (u0, v0, (h, w)), the projection of the model's bounding
+    box grown by margin_px, not clipped to the image (within twice its size each way); None when
+    the box reaches behind the camera or projects wholly outside that."""
+    lo, hi = model.vertices.min(axis=0), model.vertices.max(axis=0)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    cc = transform_points(T_camera_part, corners)
+    if np.any(cc[:, 2] <= 1.0):
+        return None
+    uv = project(cc, camera)
+    limit = np.array([2 * camera.width, 2 * camera.height])
+    u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int) - margin_px, -limit)
+    u1, v1 = np.minimum(np.ceil(uv.max(axis=0)).astype(int) + margin_px + 1, limit + [camera.width, camera.height])
+    if u1 <= u0 or v1 <= v0:  # a wild hypothesis projecting far outside the image
+        return None
+    return int(u0), int(v0), (int(v1 - v0), int(u1 - u0))
+
+
 def render_model(
     model: PartModel, T_camera_part: np.ndarray, camera: Camera, margin_px: int = 2, incidence: bool = True
 ) -> Rendering:
@@ -93,18 +113,10 @@ def render_model(
     alone (the smeared fit renders ~9 times a part and never looks at the surface angle; its
     normals were a sixth of each rendering).
     """
-    lo, hi = model.vertices.min(axis=0), model.vertices.max(axis=0)
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    cc = transform_points(T_camera_part, corners)
-    if np.any(cc[:, 2] <= 1.0):
+    window = render_window(model, T_camera_part, camera, margin_px)
+    if window is None:
         return Rendering(0, 0, np.full((0, 0), np.inf), np.zeros((0, 0)))
-    uv = project(cc, camera)
-    limit = np.array([2 * camera.width, 2 * camera.height])
-    u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int) - margin_px, -limit)
-    u1, v1 = np.minimum(np.ceil(uv.max(axis=0)).astype(int) + margin_px + 1, limit + [camera.width, camera.height])
-    if u1 <= u0 or v1 <= v0:  # a wild hypothesis projecting far outside the image
-        return Rendering(0, 0, np.full((0, 0), np.inf), np.zeros((0, 0)))
-    shape = (int(v1 - v0), int(u1 - u0))
+    u0, v0, shape = window
     hull_uv = project(transform_points(T_camera_part, hull_points(model)), camera)
     vv, uu = _covered_pixels(hull_uv, int(u0), int(v0), shape)
     # the camera ray (x, y, 1) of each pixel, in the part frame (the rotation keeps its length, so
