@@ -149,7 +149,7 @@ def segment_scene(
     rng = np.random.default_rng(params.seed)
     n_sample = min(len(pts_cam), PLANE_SAMPLES)
     sample_idx = np.sort(rng.choice(len(pts_cam), n_sample, replace=False))
-    sample, _ = preprocess.crop_to_roi(pts_cam[sample_idx], T_base_camera, params.roi_min, params.roi_max)
+    sample, in_roi = preprocess.crop_to_roi(pts_cam[sample_idx], T_base_camera, params.roi_min, params.roi_max)
     t = timer.add("crop", t)
     plane = preprocess.fit_plane(
         sample, params.plane_distance_mm, params.seed, params.plane_iterations, expected=expected_plane
@@ -181,6 +181,12 @@ def segment_scene(
         supported = preprocess.supported_returns(pix, cam_depth, FLYING_PIXEL_TOL * params.plane_distance_mm)
         pts, pix = pts[supported], pix[supported]
     t = timer.add("outliers", t)
+    if noisy:
+        # RANSAC's refit on its hypothesis' inliers (within plane_distance_mm, here about one sigma)
+        # is held near that hypothesis; on the quieter sensors that band spans 3 sigma (stereo) to
+        # 30 (structured light), and the belt came out within 0.007 deg
+        plane = _refined_belt(plane, sample, pts_cam[sample_idx[in_roi]], pix, camera, cam_depth.shape, noise_mm)
+    t = timer.add("plane", t)
     voxel_mm = _grouping_voxel_mm(params)
     centroids, voxel_of = preprocess.voxel_grid(pts, voxel_mm)
     t = timer.add("voxel", t)
@@ -223,6 +229,28 @@ def segment_scene(
     noise = SensorNoise(noise_mm, preprocess.estimate_edge_band_px(seg_images), block)
     timer.add("noise", t)
     return SceneSegmentation(segments, plane, timer.ms, noise)
+
+
+BELT_MASK_PX = 8  # returns this close to a part's are not belt: its edge smear reaches ~4 px
+
+
+def _refined_belt(plane: Plane, sample: np.ndarray, sample_camera: np.ndarray, part_pixels: np.ndarray,
+                  camera: Camera, shape: tuple[int, int], noise_mm: float) -> Plane:
+    """The belt refitted on the plane sample's belt returns (preprocess.refine_plane): those at
+    least BELT_MASK_PX from every return above the belt (part_pixels, flat indices), since the
+    smear at a part's edge lies on one side of the belt only."""
+    # in blocks of BELT_MASK_PX: a block next to one holding a part's return is not belt (1 ms where
+    # growing the full-resolution mask took 3)
+    b = max(BELT_MASK_PX, 1)
+    rows, cols = -(-shape[0] // b), -(-shape[1] // b)
+    v, u = np.divmod(part_pixels[part_pixels >= 0], shape[1])
+    near_parts = np.zeros((rows, cols), dtype=bool)
+    near_parts[v // b, u // b] = True
+    near_parts = preprocess.grown(near_parts, 1)
+    pix = preprocess.pixel_indices(sample_camera, camera)
+    pv, pu = np.divmod(np.maximum(pix, 0), shape[1])
+    belt = (pix >= 0) & ~near_parts[pv // b, pu // b]
+    return preprocess.refine_plane(sample[belt], plane, noise_mm)
 
 
 def _grouping_voxel_mm(params: DetectParams) -> float:

@@ -181,6 +181,34 @@ def fit_plane(
     return plane
 
 
+def refine_plane(
+    points: np.ndarray, plane: Plane, noise_mm: float, band_sigmas: float = 2.0, passes: int = 2
+) -> Plane:
+    """The plane refitted by least squares on the points within band_sigmas x noise_mm of it, in
+    `passes` passes, each on the band around the plane the last one left.
+
+    RANSAC's own refit uses the inliers of its hypothesis within the belt-removal distance; under
+    1.5 mm of noise that band is one sigma wide and holds the fit near the hypothesis, which came
+    out tilted by 0.08 deg (median of 15 time-of-flight singles, at most 0.16). Two sigma around
+    the fit itself let it move: 0.01 deg. What stands above the belt must be out of `points`
+    already (the caller masks the parts and their edge smear): the smear is one-sided, and
+    within the band it lifted the plane by 0.09-0.23 mm (6 time-of-flight clutter scenes).
+    """
+    normal, d = plane.normal, plane.d
+    band = band_sigmas * max(noise_mm, 1e-6)
+    for _ in range(passes):
+        near = points[np.abs(points @ normal + d) <= band]
+        if len(near) < 3:
+            return plane
+        # centroid and scatter by matrix products (np.mean over the rows took most of the time)
+        centroid = np.ones(len(near)) @ near / len(near)
+        scatter = near.T @ near / len(near) - np.outer(centroid, centroid)
+        _, vectors = np.linalg.eigh(scatter)  # its smallest axis first
+        normal = vectors[:, 0] if vectors[:, 0] @ plane.normal > 0 else -vectors[:, 0]
+        d = float(-normal @ centroid)
+    return Plane(normal, d)
+
+
 PLANE_SCORE_POINTS = 5000  # the hypotheses are scored on a seeded subset of this many points
 
 

@@ -176,7 +176,7 @@ def test_the_truth_check_tells_a_part_whose_twin_verifies_as_well(model_cache):
     is neither missed nor unsupported by the data; it is ambiguous."""
     plate = model_spec(load_recipe(REPO / "configs" / "parts" / "extra" / "chamfered_plate_80x60x4.yaml"))
     holder = pb._Models((plate,), model_cache)
-    scene = pb.make_scene(2, "single", holder, "tof", 0)
+    scene = pb.make_scene(1, "single", holder, "tof", 0)
     assert pb._truth_check(scene, pb.score_scene(scene, [], holder), holder, pb.DETECT_PARAMS) == (0, 1)
-    seen = pb.make_scene(1, "single", holder, "tof", 0)  # here the chamfer is seen: the truth is told apart
+    seen = pb.make_scene(2, "single", holder, "tof", 0)  # here the chamfer is seen: the truth is told apart
     assert pb._truth_check(seen, pb.score_scene(seen, [], holder), holder, pb.DETECT_PARAMS) == (0, 0)

@@ -11,6 +11,7 @@ from perception_scenes import REPO
 from cell.config_loader import load_recipe
 from cell.vision import model_spec
 from perception import detect as D
+from perception.geometry import transform_points
 from sim_drivers import perception_bench as pb
 
 
@@ -61,3 +62,51 @@ def test_time_of_flight_blanks_are_found_and_nothing_is_accepted_wrong(holder, s
     assert "accepted_wrong" not in sum(outcomes.values(), []), outcomes
     assert outcomes["blank_100x100x5"] == ["success"] * len(outcomes["blank_100x100x5"]), outcomes
     assert len(outcomes["blank_100x100x5"]) >= 1
+
+
+def _belt_error(plane) -> tuple[float, float]:
+    """Tilt (deg) of a fitted belt against the true one, and its height error (mm) at the station."""
+    tilt = float(np.degrees(np.arccos(min(1.0, abs(plane.normal @ pb.BELT.normal)))))
+    return tilt, float(-plane.signed_distance(pb.STATION[None])[0])
+
+
+def test_the_belt_is_refitted_level_where_ransac_left_it_tilted(holder):
+    """Under 1.5 mm of noise RANSAC's plane, refitted on the inliers of its own hypothesis (one
+    sigma), stays tilted with it; the frame's belt is refitted on two sigma of its own band,
+    away from the parts, and comes out level (a part lying on it inherits every bit of tilt)."""
+    ransac, refitted = [], []
+    for index in range(4):
+        scene = pb.make_scene(index, "single", holder, "tof", seed=0)
+        seg = D.segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS,
+                              pb.BELT)
+        refitted.append(_belt_error(seg.plane))
+        pts = transform_points(pb.T_BASE_CAMERA, scene.points_camera[::20])
+        inside = np.all((pts >= pb.ROI_MIN) & (pts <= pb.ROI_MAX), axis=1)
+        ransac.append(_belt_error(D.preprocess.fit_plane(pts[inside], pb.DETECT_PARAMS.plane_distance_mm, 0,
+                                                         expected=pb.BELT)))
+    assert np.median([t for t, _ in ransac]) > 0.04  # the precondition: RANSAC's tilt
+    assert max(t for t, _ in refitted) < 0.025
+    assert max(abs(h) for _, h in refitted) < 0.04
+
+
+def test_the_belt_refit_leaves_out_the_parts_and_the_smear_beside_them(holder):
+    """In clutter the parts' lowest returns and the smear at their edges lie on one side of the
+    belt, inside the refit's band: refitted on every return, the belt rises (the precondition);
+    on the returns away from the parts, it does not."""
+    def heights():
+        out = []
+        for index in range(6):
+            scene = pb.make_scene(index, "clutter", holder, "tof", seed=0)
+            seg = D.segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA,
+                                  pb.DETECT_PARAMS, pb.BELT)
+            out.append(_belt_error(seg.plane)[1])
+        return np.array(out)
+
+    masked = heights()
+    refitted = D._refined_belt
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(D, "_refined_belt", lambda plane, sample, sample_camera, part_pixels, *rest:
+                   refitted(plane, sample, sample_camera, part_pixels[:0], *rest))
+        unmasked = heights()
+    assert unmasked.mean() > 0.05  # lifted
+    assert abs(masked.mean()) < 0.015 and np.abs(masked).max() < 0.025

@@ -208,3 +208,26 @@ def test_grown_is_the_square_maximum_filter(shape, r):
     mask[0, 0] = mask[-1, -1] = True
     expected = ndimage.maximum_filter(mask, size=2 * r + 1, mode="constant", cval=False)
     assert np.array_equal(preprocess.grown(mask, r), expected)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_plane_refit_on_two_sigma_of_its_band_levels_a_tilted_start(seed):
+    """A start tilted 0.15 deg and 0.3 mm high over a belt with 1.5 mm of noise: two passes of
+    least squares on the returns within two sigma of the plane bring it within 0.02 deg and
+    0.05 mm. On the inliers of the start alone (one sigma, RANSAC's refit) it stays tilted."""
+    from perception.types import Plane
+
+    rng = np.random.default_rng(seed)
+    belt = grid(250, 650, -170, 170, 0.0, 1.0)
+    belt[:, 2] += rng.normal(0.0, 1.5, len(belt))
+    tilt = np.radians(0.15)
+    n = np.array([np.sin(tilt), 0.0, np.cos(tilt)])
+    start = Plane(n, float(-n @ np.array([450.0, 0.0, 0.3])))
+
+    def error(p):  # tilt, and height at the belt's centre
+        return np.degrees(np.arccos(min(1.0, p.normal[2]))), abs(p.signed_distance(np.array([[450.0, 0.0, 0.0]]))[0])
+
+    tilt_deg, height = error(preprocess.refine_plane(belt, start, 1.5))
+    assert tilt_deg < 0.02 and height < 0.05
+    held, _ = error(preprocess.refine_plane(belt, start, 1.5, band_sigmas=1.0, passes=1))
+    assert held > 0.05

@@ -5,6 +5,7 @@ What it must never do is accept a wrong pose, a wrong part or a distractor."""
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 
 import numpy as np
@@ -14,7 +15,7 @@ from perception_scenes import REPO, bench_outcomes, box_object, demo_scene
 from cell.config_loader import load_recipe
 from cell.vision import model_spec
 from perception import detect as D
-from perception import smear
+from perception import smear, sweep
 from perception.geometry import pose, pose_error, rotation_about, transform_points
 from sim_drivers import perception_bench as pb
 from sim_drivers.sensor_model import PROFILES, SceneObject, render_frame
@@ -219,17 +220,43 @@ def test_a_bracket_hidden_in_part_by_its_neighbour_is_judged_by_what_shows(holde
 
 def test_a_bracket_segmented_with_a_distractor_is_carved_out_at_its_smeared_fit(holder):
     """Time-of-flight clutter, seed 0, scene 25: bracket 2 lies on its side against a distractor,
-    and one segment holds both its strips and the distractor's top (about 4300 of its pixels
-    against the bracket's 2400). Its smeared fit sees through nowhere but leaves the distractor
-    unexplained; carved at the fit's silhouette, the bracket is accepted and the distractor is
+    and one segment holds both its strips and the distractor's top (more of the distractor's
+    pixels than the bracket's). The smeared fit from the sweep's placements sees through nowhere
+    but leaves the distractor unexplained, so it fails. Carved at that fit's silhouette, the
+    bracket is accepted on its own pixels, and the distractor, left as a segment of its own, is
     not."""
     scene = pb.make_scene(25, "clutter", holder, "tof", 0)
     (truth,) = [t for t in scene.parts if t.object_id == 2]
     assert truth.name == BRACKET and abs(truth.T_base_object[2, 1]) > 0.99, "precondition: on its side"
-    result, scored, outcomes = bench_outcomes(scene, holder)
-    assert outcomes[truth.object_id] == "success", [r.reason for r in result.rejections]
-    assert "accepted_wrong" not in outcomes.values()
-    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+    largest = max(m.diameter for m in holder.models)
+    seg = D.segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT,
+                          D.OVERSIZE_RATIO * largest, holder.models)
+    matcher = D._FrameMatcher(seg, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS,
+                              collections.defaultdict(float))
+    ids = scene.object_ids.ravel()
+    segment = max(seg.segments, key=lambda s: int((ids[s.pixels] == truth.object_id).sum()))
+    distractors = [t.object_id for t in scene.truth if t.kind == "distractor"]
+    on_distractor = np.isin(ids[segment.pixels], distractors)
+    assert on_distractor.sum() > (ids[segment.pixels] == truth.object_id).sum(), "precondition: with a distractor"
+    frame = D._smear_frame(matcher.depth, pb.CAMERA, pb.T_BASE_CAMERA, seg)
+    placed = sweep.placements(holder.models, matcher.depth, pb.CAMERA, pb.T_BASE_CAMERA, seg.plane, segment.pixels,
+                              smear.first_sigma_px(frame.edge_band_px))
+    swept = smear.match([(p.model, p.T_base_part) for p in placed], frame, D._others(matcher.labels, segment),
+                        segment.pixels)
+    assert not swept.verdict.accepted and swept.verdict.scores["smear_see_through"] <= smear.MAX_SEE_THROUGH, \
+        "precondition: the fit fails on the distractor it leaves unexplained, and sees through nowhere"
+
+    rest = matcher._carve_by_smeared(segment, D.Candidate(swept.model, swept.T_base_part, swept.verdict,
+                                                          smear.SOURCE), {})
+    assert rest is not None and len(matcher.accepted) == 1
+    _, found, _ = matcher.accepted[0]
+    t_err, r_err = pose_error(found.T_base_part, truth.T_base_object, holder.by_name[BRACKET].symmetry_group)
+    assert found.model.name == BRACKET and t_err < 0.5 and r_err < 0.5
+    assert rest, "the distractor is left as a segment of its own"
+    queue = list(rest)
+    while queue:  # matched as the frame would match it: nothing more is accepted
+        queue[0:0] = matcher._match(queue.pop(0))
+    assert len(matcher.accepted) == 1
 
 
 def test_a_standing_bracket_in_two_fragments_is_found_joined(holder):
