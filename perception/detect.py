@@ -231,6 +231,20 @@ def segment_scene(
     return SceneSegmentation(segments, plane, timer.ms, noise)
 
 
+def _explains_more(a: smear.Outcome, b: smear.Outcome) -> bool:
+    return a.verdict.scores["smear_inlier_ratio"] > b.verdict.scores["smear_inlier_ratio"]
+
+
+def _found_already(pixels: np.ndarray, claimed: np.ndarray) -> bool:
+    """Are these pixels mostly inside the silhouettes of the parts accepted so far?"""
+    return _share_claimed(pixels, claimed) >= CLAIMED_SHARE
+
+
+def _explains_its_piece(found: Candidate) -> bool:
+    """Does a part carved out through the smear explain the recipe's share of its piece?"""
+    return found.verdict.scores["fitness"] >= found.model.spec.min_fitness
+
+
 BELT_MASK_PX = 8  # returns this close to a part's are not belt: its edge smear reaches ~4 px
 
 
@@ -239,8 +253,8 @@ def _refined_belt(plane: Plane, sample: np.ndarray, sample_camera: np.ndarray, p
     """The belt refitted on the plane sample's belt returns (preprocess.refine_plane): those at
     least BELT_MASK_PX from every return above the belt (part_pixels, flat indices), since the
     smear at a part's edge lies on one side of the belt only."""
-    # in blocks of BELT_MASK_PX: a block next to one holding a part's return is not belt (1 ms where
-    # growing the full-resolution mask took 3)
+    # in blocks of BELT_MASK_PX (a block next to one holding a part's return is not belt): the mask
+    # of a 600 x 800 image shrinks to 75 x 100 before it is grown
     b = max(BELT_MASK_PX, 1)
     rows, cols = -(-shape[0] // b), -(-shape[1] // b)
     v, u = np.divmod(part_pixels[part_pixels >= 0], shape[1])
@@ -904,7 +918,11 @@ class _FrameMatcher:
                 return sharp
             t = time.perf_counter()
             swept = smear.match([(p.model, p.T_base_part) for p in placed], frame, blocked, segment.pixels)
-            if swept is not None and (out is None or swept.verdict.accepted):
+            # of two that fail, the one that explains more is the one to carve at (a part and a
+            # distractor's top in one segment: from the normal path's starts the fit saw through the
+            # distractor, 0.32 of the returns explained; from the sweep's it did not, 0.45, and
+            # carved there the part was found)
+            if swept is not None and (out is None or swept.verdict.accepted or _explains_more(swept, out)):
                 out = swept
             self.timings["sweep"] += (time.perf_counter() - t) * 1e3
         if out is None:
@@ -1043,8 +1061,13 @@ class _FrameMatcher:
         of their own, the rest as another segment (whose smear the fit leaves out, as any other
         segment's, where the model does not lie: grown by the smear's reach instead, the piece
         kept the touching distractor's edge, and a true pose explained 0.88 of it). Kept only
-        if the part is accepted there; returns None otherwise, else the work of what it leaves
-        of the segment."""
+        if the part is accepted there and explains most of its piece; returns None otherwise,
+        else the work of what it leaves of the segment.
+
+        The piece is the fit's own silhouette, so the smeared judgement alone can pass on it
+        where there is no part: a fit on a distractor's top passed it (0.94 of the returns
+        explained) while explaining 0.18 of the piece's pixels. Nor is a piece that a part
+        already found mostly claims carved (that part was found a second time, 2.6 mm off)."""
         scores = smeared.verdict.scores
         if smeared.verdict.rendering is None or scores.get("smear_see_through", 1.0) > smear.MAX_SEE_THROUGH:
             return None
@@ -1052,10 +1075,12 @@ class _FrameMatcher:
         min_pixels = self.params.min_cluster_points
         if (~inside).sum() < min_pixels or inside.sum() < min_pixels:
             return None  # nothing beyond the part's reach to leave out, or the part misses it
+        if _found_already(segment.pixels[inside], self.claimed):
+            return None  # the fit lies on a part already found: the piece is a fragment of it
         saved = self.labels.ravel()[segment.pixels].copy()
         built = self._build([segment.pixels[inside]], segment.pixels)
         found = self._match_smeared(built[0], [smeared]) if built else None
-        if found is None or not found.verdict.accepted:
+        if found is None or not found.verdict.accepted or not _explains_its_piece(found):
             self.labels.ravel()[segment.pixels] = saved
             return None
         self._accept(built[0], found, ms)

@@ -224,7 +224,9 @@ def test_a_bracket_segmented_with_a_distractor_is_carved_out_at_its_smeared_fit(
     pixels than the bracket's). The smeared fit from the sweep's placements sees through nowhere
     but leaves the distractor unexplained, so it fails. Carved at that fit's silhouette, the
     bracket is accepted on its own pixels, and the distractor, left as a segment of its own, is
-    not."""
+    not. The frame as a whole finds it so too: from the normal path's starts the smeared fit sees
+    through the distractor (0.32 explained), and of two fits that fail, the one that explains more
+    is the one carved at."""
     scene = pb.make_scene(25, "clutter", holder, "tof", 0)
     (truth,) = [t for t in scene.parts if t.object_id == 2]
     assert truth.name == BRACKET and abs(truth.T_base_object[2, 1]) > 0.99, "precondition: on its side"
@@ -257,6 +259,43 @@ def test_a_bracket_segmented_with_a_distractor_is_carved_out_at_its_smeared_fit(
     while queue:  # matched as the frame would match it: nothing more is accepted
         queue[0:0] = matcher._match(queue.pop(0))
     assert len(matcher.accepted) == 1
+
+    result, scored, outcomes = bench_outcomes(scene, holder)
+    assert outcomes[truth.object_id] == "success", [r.reason for r in result.rejections]
+    assert "accepted_wrong" not in outcomes.values()
+    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+
+
+def test_a_fit_carved_out_on_a_distractor_must_explain_its_piece(holder):
+    """Time-of-flight clutter, seed 0, scene 38: a segment that is a distractor's top (and 25 of a
+    blank's pixels) fails the smeared fit (0.67 explained), and carved at that fit, the piece is
+    nearly all distractor. Judged through the smear alone, a bracket there passes (0.94 of the returns
+    explained, the carve's own silhouette) while explaining 0.18 of the piece's pixels: without
+    the fitness of the piece it is accepted where there is no part (the precondition). With it,
+    no bracket is accepted there and every part is found."""
+    scene = pb.make_scene(38, "clutter", holder, "tof", 0)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(D, "_explains_its_piece", lambda found: True)
+        _, unguarded, _ = bench_outcomes(scene, holder)
+    assert unguarded["false_positives"] >= 1, "precondition: a phantom bracket without the guard"
+    result, scored, outcomes = bench_outcomes(scene, holder)
+    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+    assert set(outcomes.values()) == {"success"}, [r.reason for r in result.rejections]
+
+
+def test_a_part_already_found_is_not_carved_out_again(holder):
+    """Time-of-flight clutter, seed 2, scene 7: bracket 3 is accepted, and a later segment holds
+    bracket 4's pixels and some of bracket 3's. Carved at a smeared fit on bracket 3,
+    the piece lies inside bracket 3's claimed silhouette: without the check it is accepted a
+    second time, 2.6 mm off (the precondition). With it, bracket 3 is found once."""
+    scene = pb.make_scene(7, "clutter", holder, "tof", 2)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(D, "_found_already", lambda pixels, claimed: False)
+        _, unguarded, _ = bench_outcomes(scene, holder, seed=2)
+    assert unguarded["false_positives"] >= 1, "precondition: a part found twice without the check"
+    _, scored, outcomes = bench_outcomes(scene, holder, seed=2)
+    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+    assert "accepted_wrong" not in outcomes.values()
 
 
 def test_a_standing_bracket_in_two_fragments_is_found_joined(holder):
