@@ -235,11 +235,6 @@ def _explains_more(a: smear.Outcome, b: smear.Outcome) -> bool:
     return a.verdict.scores["smear_inlier_ratio"] > b.verdict.scores["smear_inlier_ratio"]
 
 
-def _found_already(pixels: np.ndarray, claimed: np.ndarray) -> bool:
-    """Are these pixels mostly inside the silhouettes of the parts accepted so far?"""
-    return _share_claimed(pixels, claimed) >= CLAIMED_SHARE
-
-
 def _explains_its_piece(found: Candidate) -> bool:
     """Does a part carved out through the smear explain the recipe's share of its piece?"""
     return found.verdict.scores["fitness"] >= found.model.spec.min_fitness
@@ -255,7 +250,7 @@ def _refined_belt(plane: Plane, sample: np.ndarray, sample_camera: np.ndarray, p
     smear at a part's edge lies on one side of the belt only."""
     # in blocks of BELT_MASK_PX (a block next to one holding a part's return is not belt): the mask
     # of a 600 x 800 image shrinks to 75 x 100 before it is grown
-    b = max(BELT_MASK_PX, 1)
+    b = BELT_MASK_PX
     rows, cols = -(-shape[0] // b), -(-shape[1] // b)
     v, u = np.divmod(part_pixels[part_pixels >= 0], shape[1])
     near_parts = np.zeros((rows, cols), dtype=bool)
@@ -712,6 +707,11 @@ def _share_claimed(pixels: np.ndarray, claimed: np.ndarray) -> float:
     return float(claimed.ravel()[pixels].mean()) if len(pixels) else 1.0
 
 
+def _found_already(pixels: np.ndarray, claimed: np.ndarray) -> bool:
+    """Are these pixels mostly inside the silhouettes of the parts accepted so far?"""
+    return _share_claimed(pixels, claimed) >= CLAIMED_SHARE
+
+
 def _silhouette_mask(rendering: verify.Rendering, shape: tuple[int, int], grow_px: int) -> np.ndarray:
     """(H, W) bool: the rendered model's silhouette grown by grow_px pixels."""
     out = np.zeros(shape, dtype=bool)
@@ -817,10 +817,10 @@ class _FrameMatcher:
         queue = [_Work(s) for s in self.seg.segments]
         while queue:
             work = queue.pop(0)
-            if _share_claimed(work.segment.pixels, self.claimed) >= CLAIMED_SHARE:
+            if _found_already(work.segment.pixels, self.claimed):
                 continue  # a fragment of a part already found (a flange seen apart from its base)
             queue[0:0] = self._match(work)
-        self.rejected = [r for r in self.rejected if _share_claimed(r[0].pixels, self.claimed) < CLAIMED_SHARE]
+        self.rejected = [r for r in self.rejected if not _found_already(r[0].pixels, self.claimed)]
         self._polish_accepted()
 
     def _polish_accepted(self) -> None:
@@ -995,7 +995,7 @@ class _FrameMatcher:
         # only fragments that failed alone: a segment that may be a part by itself is left to be one
         rejected = {r[0].index + 1 for r in self.rejected}
         candidates = [self.by_label[k] for k in near if k in rejected and k != segment.index + 1]
-        candidates = [c for c in candidates if _share_claimed(c.pixels, self.claimed) < CLAIMED_SHARE]
+        candidates = [c for c in candidates if not _found_already(c.pixels, self.claimed)]
         for other in sorted(candidates, key=lambda c: len(c.pixels))[:JOIN_TRIES]:
             key = frozenset((segment.index, other.index))
             if key in self.joined or self.derived >= MAX_DERIVED_PIECES:

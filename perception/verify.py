@@ -118,7 +118,7 @@ def render_model(
         return Rendering(0, 0, np.full((0, 0), np.inf), np.zeros((0, 0)))
     u0, v0, shape = window
     hull_uv = project(transform_points(T_camera_part, hull_points(model)), camera)
-    vv, uu = _covered_pixels(hull_uv, int(u0), int(v0), shape)
+    vv, uu = _covered_pixels(hull_uv, u0, v0, shape)
     # the camera ray (x, y, 1) of each pixel, in the part frame (the rotation keeps its length, so
     # t_hit stays camera depth)
     d_cam = np.empty((len(uu), 3))
@@ -133,12 +133,12 @@ def render_model(
     depth = np.full(shape[0] * shape[1], np.inf)
     depth[flat] = hit["t_hit"].numpy()
     if not incidence:
-        return Rendering(int(u0), int(v0), depth.reshape(shape), None)
+        return Rendering(u0, v0, depth.reshape(shape), None)
     nrm = hit["primitive_normals"].numpy()
     cos_inc = np.zeros(shape[0] * shape[1])
     cos_inc[flat] = np.abs(np.einsum("ij,ij->i", nrm, rays[:, 3:], dtype=np.float64)) / np.linalg.norm(d_cam, axis=1)
     cos_inc[~np.isfinite(depth)] = 0.0
-    return Rendering(int(u0), int(v0), depth.reshape(shape), cos_inc.reshape(shape))
+    return Rendering(u0, v0, depth.reshape(shape), cos_inc.reshape(shape))
 
 
 def _covered_pixels(hull_uv: np.ndarray, u0: int, v0: int, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:

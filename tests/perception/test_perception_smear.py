@@ -289,8 +289,17 @@ def test_a_part_already_found_is_not_carved_out_again(holder):
     the piece lies inside bracket 3's claimed silhouette: without the check it is accepted a
     second time, 2.6 mm off (the precondition). With it, bracket 3 is found once."""
     scene = pb.make_scene(7, "clutter", holder, "tof", 2)
+    carve, found_already = D._FrameMatcher._carve_by_smeared, D._found_already
+
+    def carve_unchecked(self, *args):  # the check left out of the carve alone
+        D._found_already = lambda pixels, claimed: False
+        try:
+            return carve(self, *args)
+        finally:
+            D._found_already = found_already
+
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(D, "_found_already", lambda pixels, claimed: False)
+        mp.setattr(D._FrameMatcher, "_carve_by_smeared", carve_unchecked)
         _, unguarded, _ = bench_outcomes(scene, holder, seed=2)
     assert unguarded["false_positives"] >= 1, "precondition: a part found twice without the check"
     _, scored, outcomes = bench_outcomes(scene, holder, seed=2)
