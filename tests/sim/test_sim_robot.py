@@ -336,12 +336,16 @@ def test_a_move_longer_than_its_timeout_stops_and_raises():
 
     async def go():
         robot = await _ready(twins)
+        lag0 = twins.world.clock.lag_s
         with pytest.raises(DriverTimeout):
             await robot.move_l(tcp((300.0, 400.0, 300.0)), 100.0, 1000.0, 1.0)  # needs 4.1 s
-        return await robot.status(1.0)
+        return await robot.status(1.0), twins.world.clock.lag_s - lag0
 
-    st = run(go())
-    assert not st.moving and 50.0 < st.T_base_tcp[1, 3] < 150.0
+    st, lag = run(go())
+    # Stopped at the 1 s deadline the arm halts ~100 mm along. At 200x a host hiccup of a few
+    # milliseconds wakes the driver late by as many hundred sim milliseconds, and the arm runs on
+    # at 100 mm/s until then: the clock records that lag, and the bound allows exactly it.
+    assert not st.moving and 50.0 < st.T_base_tcp[1, 3] < 150.0 + 100.0 * lag
 
 
 def test_a_second_concurrent_move_is_rejected():
