@@ -56,6 +56,11 @@ POLISH_AGREE_MM, POLISH_AGREE_DEG = 1.5, 1.5
 OVERSIZE_RATIO = 1.3  # a footprint beyond 1.3 x the largest model diameter cannot be one part
 FLYING_PIXEL_TOL = 2.0  # a return's neighbours agree with it within this many belt-removal distances
 NOISY_SENSOR_MM, NOISY_SMOOTH_PX = 1.0, 5  # depth noise above which segments are classified smoothed
+# Below this depth noise the outline is sharper than a pixel (EdgeObservations.sharp): structured
+# light (0.05 mm) cuts a step within the pixel. At stereo's 0.5 mm the outline is blurred over about
+# a pixel, and bounding its pairs to their intervals made brackets worse (rotation p95 0.066 ->
+# 0.074 deg, 25 singles), so there the midpoints are fitted as before.
+SHARP_OUTLINE_NOISE_MM = 0.2
 # The surface returns used for fitting keep this far from the outline: mixed pixels of a smeared
 # tall step (2 mm sigma) pull the fit (a bracket on its side came out 1.4 mm / 1.8 deg off).
 CORE_ERODE_PX, NOISY_CORE_ERODE_PX = 2, 5
@@ -296,7 +301,8 @@ def build_segment(
         depth, camera, T_base_camera, plane, pixels, jump_mm=params.plane_distance_mm, exclude=others,
         smooth_px=NOISY_SMOOTH_PX if noisy else 0, erode_px=NOISY_CORE_ERODE_PX if noisy else CORE_ERODE_PX,
     )
-    edges = seg_img.edges  # all of them: the outline coverage needs them one pixel apart
+    # all of them: the outline coverage needs them one pixel apart
+    edges = replace(seg_img.edges, sharp=noise_mm < SHARP_OUTLINE_NOISE_MM)
     points = _block_average(depth, camera, T_base_camera, seg_img.core, params.voxel_mm)
     if len(points) < 10:
         return None

@@ -10,6 +10,8 @@ minimises, with exact CAD normals and robust (Cauchy) weights,
   - contour: m . (T b - e), e the nearest model silhouette-edge sample to the scene edge point b,
     m the edge normal perpendicular to the viewing ray (so edge depth errors do not leak in).
 Both residuals have the point-to-plane form, so one 6x6 normal equation solves them together.
+A sharp outline (structured light) is fitted at the finest gate by each pair's interval instead of
+its midpoint (_interval_terms).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
+from scipy.special import ndtr
 
 from perception.geometry import invert, se3_exp, transform_points
 from perception.models import mesh_scene, nearest_rest_facet, rest_contacts
@@ -126,6 +129,48 @@ def _phase_weight(edge_dirs_part: np.ndarray, T_part_base: np.ndarray, T_base_ca
     return np.clip(tan_a / ALIGNED_TAN, ALIGNED_FLOOR, 1.0)
 
 
+# A sharp outline (EdgeObservations.sharp): the edge lies uniformly between its pair's pixel
+# centres, blurred by s. Along an edge near a low-order pixel slope (45 deg, atan 1/3, ...) the
+# pairs repeat the same few sub-pixel phases, so their midpoints share one error and pull the pose
+# by up to a quarter pixel: brackets in structured light turned 0.03-0.09 deg about the vertical
+# with a noise-free depth image, and within 0.003-0.014 deg when fitted to the true edge crossings.
+# The interval likelihood gives the phases no pull while they are within their pairs.
+SHARP_BLUR_FLOOR = 0.15  # the blur s is at least this share of the median half-interval
+# A weak pull to the midpoints keeps the step defined where every interval is satisfied (the
+# likelihood is flat there); 0.0-0.2 gave the same poses within 0.003 deg (25 brackets).
+MIDPOINT_SHARE = 0.02
+
+
+def _interval_terms(d: np.ndarray, half: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Newton terms (residual, weight) of -log P(d), d the model edge's offset from a pair midpoint.
+
+    The edge lies uniformly within +-half of the midpoint (the pair's interval along the edge
+    normal), blurred by a Gaussian whose s is what the residuals' robust scale sigma leaves after
+    the quantisation. The density is log-concave, so its second derivative c lies in [0, 1/s^2];
+    returned as (g / c, c) for _accumulate: the gradient g and the curvature c.
+    """
+    quantisation = float(np.mean(half**2)) / 3.0
+    s = float(np.sqrt(max(sigma**2 - quantisation, (SHARP_BLUR_FLOOR * float(np.median(half))) ** 2, 1e-12)))
+    a = (half - d) / s
+    b = (-half - d) / s
+    pa = np.exp(-0.5 * a * a) / np.sqrt(2.0 * np.pi)
+    pb = np.exp(-0.5 * b * b) / np.sqrt(2.0 * np.pi)
+    inside = ndtr(a) - ndtr(b)
+    excess = np.abs(d) - half
+    far = inside < 1e-6  # beyond the interval by ~5 s: the Gaussian tail, in closed form
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        g = (pa - pb) / (s * inside)
+        c = (a * pa - b * pb) / (s * s * inside) + g * g
+    g = np.where(far, np.sign(d) * excess / s**2, g)
+    c = np.clip(np.where(far, 1.0 / s**2, c), 0.0, 1.0 / s**2)
+    # robust as the midpoint model: the pull beyond the interval falls off as Cauchy's
+    robust = 1.0 / (1.0 + (np.maximum(excess, 0.0) / (CAUCHY_K * s)) ** 2)
+    midpoint = MIDPOINT_SHARE / (1.0 + (d / (CAUCHY_K * sigma)) ** 2) / (half**2 / 3.0 + s * s)
+    g = robust * g + midpoint * d
+    c = robust * c + midpoint
+    return g / c, c
+
+
 def _robust_scale(r: np.ndarray, floor: float) -> float:
     if r.size < 10:
         return floor
@@ -221,22 +266,29 @@ def refine(
     s_rmse = c_rmse = 0.0
     s_in = c_in = 0
     edge_points = edges.points if edges is not None else np.zeros((0, 3))
+    # a sharp outline is fitted by its pairs' intervals at the finest gate (_interval_terms)
+    edge_steps = edges.steps if edges is not None and edges.sharp else None
     if len(edge_points) > MAX_FIT_EDGES:
-        edge_points = edge_points[:: int(np.ceil(len(edge_points) / MAX_FIT_EDGES))]
+        every = int(np.ceil(len(edge_points) / MAX_FIT_EDGES))
+        edge_points = edge_points[::every]
+        edge_steps = edge_steps[::every] if edge_steps is not None else None
     silhouette_from = np.full(3, np.inf)
     reach_mm = float(np.linalg.norm(model.vertices, axis=1).max())  # see _largest_motion_mm
     for k, gate in enumerate(gates_mm):
         converged = False
         # the wider gates only bring the pose into the basin: a third of the points do that as well
         # (measured: same final pose, ~25 % less time per part); the last gate uses them all
-        stride = COARSE_GATE_STRIDE if k < len(gates_mm) - 1 else 1
+        finest = k == len(gates_mm) - 1
+        stride = 1 if finest else COARSE_GATE_STRIDE
         p_gate = p_src[::stride] if len(p_src) > COARSE_GATE_MIN_POINTS else p_src
         e_gate = edge_points[::stride] if len(edge_points) > COARSE_GATE_MIN_POINTS else edge_points
+        steps_gate = edge_steps if finest else None  # (the finest gate takes every edge point)
         for _ in range(max_iterations):
             it_total += 1
             cam = transform_points(T_part_base, T_base_camera[:3, 3][None])[0]
             Htot = np.zeros((6, 6))
             gtot = np.zeros(6)
+            H_sigma = np.zeros((6, 6))  # as Htot, with the midpoint model's contour weights
             # surface: exact closest point on the mesh and its face normal
             q = transform_points(T_part_base, p_gate)
             ans = scene.compute_closest_points(o3d.core.Tensor(q.astype(np.float32)))
@@ -253,6 +305,7 @@ def refine(
                 Hs, gs = _accumulate(q[ok], n[ok], r, w)
                 Htot += Hs
                 gtot += gs
+                H_sigma += Hs
                 s_rmse = float(np.sqrt(np.mean(r**2)))
             # contour: scene silhouette points against the model's silhouette edges for this pose
             if len(e_gate):
@@ -270,8 +323,15 @@ def refine(
                         rc = np.einsum("ij,ij->i", mm, b[okc] - e[j[okc]])
                         sigma = _robust_scale(rc, contour_floor_mm)
                         w = 1.0 / (1.0 + (rc / (CAUCHY_K * sigma)) ** 2) / sigma**2
-                        w *= _phase_weight(model.edge_dirs[sil_idx[j[okc]]], T_part_base, T_base_camera)
-                        Hc, gc = _accumulate(b[okc], mm, rc, w)
+                        phase = _phase_weight(model.edge_dirs[sil_idx[j[okc]]], T_part_base, T_base_camera)
+                        Hc, gc = _accumulate(b[okc], mm, rc, w * phase)
+                        H_sigma += Hc
+                        if steps_gate is not None:
+                            # each pair's interval along the edge normal: half its step, projected
+                            st = steps_gate[okc] @ T_part_base[:3, :3].T
+                            half = 0.5 * np.abs(np.einsum("ij,ij->i", mm, st))
+                            r_eff, w_eff = _interval_terms(rc, half, sigma)
+                            Hc, gc = _accumulate(b[okc], mm, r_eff, w_eff * phase)
                         Htot += Hc
                         gtot += gc
                         c_rmse = float(np.sqrt(np.mean(rc**2)))
@@ -279,9 +339,12 @@ def refine(
                 Hr, gr = _rest_prior(model, belt, invert(T_part_base), rest_sigma_mm)
                 Htot += Hr
                 gtot += gr
+                H_sigma += Hr
             if not np.any(Htot):
                 break
-            H = Htot
+            # the pose's formal sigma, and the stop below, read the data as the midpoint model
+            # does: the interval likelihood is flat inside, and its curvature says nothing of that
+            H = H_sigma
             # Levenberg damping keeps a nearly unobservable direction from jumping
             damped = Htot + 1e-9 * np.trace(Htot) * np.eye(6)
             xi = -np.linalg.solve(damped, gtot)
@@ -291,7 +354,7 @@ def refine(
                 break
             if k < len(gates_mm) - 1 and _largest_motion_mm(xi, reach_mm) < WIDE_GATE_STOP_SHARE * gate:
                 break  # well inside the next gate's reach: that gate goes on from here
-            if np.all(np.abs(xi) < STOP_SIGMA_RATIO * _formal_sigma(damped)):
+            if np.all(np.abs(xi) < STOP_SIGMA_RATIO * _formal_sigma(H_sigma + 1e-9 * np.trace(H_sigma) * np.eye(6))):
                 # steps far below what the data can resolve: noise being chased
                 converged = True
                 break

@@ -298,6 +298,8 @@ class SegmentImage:
     step_boundary: int = 0
 
 
+# the 4-neighbour pairs (du, dv) an outline is looked for across, p = (u, v) and q = (u+du, v+dv)
+PAIR_DIRECTIONS = ((1, 0), (-1, 0), (0, 1), (0, -1))
 TALL_STEP_MM = 15.0  # a step this tall is far above any sensor's noise: its mixed pixels are smear
 
 
@@ -374,8 +376,10 @@ def segment_image(
     the pixel a few steps beyond it (past a smeared step) saw something farther by more than
     `jump_mm`, the point halfway between the pixel centres, at the depth of the first clean
     return inward of p (p itself may be a mixed pixel partway down the step). The true edge lies
-    between the two centres, so the midpoint is unbiased. A closer q is an occluder, not the
-    part's outline, and is skipped.
+    between the two centres, so the midpoint is unbiased on average (though not along an edge
+    near a simple pixel slope, where the pairs share one phase: see fine._interval_terms). With
+    each point goes its pair's step, p to q. A closer q is an occluder, not the part's outline,
+    and is skipped.
     """
     h, w = depth.shape
     empty = EdgeObservations(np.zeros((0, 3)))
@@ -423,7 +427,7 @@ def segment_image(
         D = median_filter(np.where(np.isfinite(D), D, np.inf), smooth_px, grown(near, 1))
         D[~np.isfinite(D)] = np.nan
     Dpad = np.pad(D, reach, constant_values=np.nan)
-    for du, dv in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+    for du, dv in PAIR_DIRECTIONS:
         p_sl, q_sl = _shifted_pairs(fg.shape, du, dv)
         zp, zq = D[p_sl], D[q_sl]
         ys, xs = p_sl
@@ -456,7 +460,9 @@ def segment_image(
     uv = np.concatenate(uv_list)
     z = np.concatenate(z_list)
     d_cam = np.stack([(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy, np.ones(len(z))], axis=1)
-    edges = EdgeObservations(transform_points(T_base_camera, d_cam * z[:, None]))
+    pair_steps = [(du / camera.fx, dv / camera.fy, 0.0) for du, dv in PAIR_DIRECTIONS]
+    steps_cam = np.repeat(pair_steps, [len(zz) for zz in z_list], axis=0) * z[:, None]
+    edges = EdgeObservations(transform_points(T_base_camera, d_cam * z[:, None]), steps_cam @ T_base_camera[:3, :3].T)
     core = ndimage.binary_erosion(fg, iterations=erode_px) if erode_px > 0 else fg
     core &= _neighbour_support(D, jump_mm) >= 5  # no flying pixels in the surface returns
     tall = top > TALL_STEP_MM

@@ -126,9 +126,17 @@ class Plane:
 @dataclass(frozen=True, eq=False)
 class EdgeObservations:
     """Where a segment ends in the depth image: points (base frame) halfway between the last pixel
-    on the part and the first one off it, at the part's depth."""
+    on the part and the first one off it, at the part's depth.
+
+    steps: for each point, the vector from its pair's first pixel to the second (one pixel along a
+    row or a column, at the point's depth). sharp: the sensor resolves a step within a pixel, so
+    the edge lies somewhere between the two pixel centres, not scattered about their midpoint
+    (fine.refine then bounds it to that interval).
+    """
 
     points: np.ndarray  # (K, 3)
+    steps: np.ndarray | None = None  # (K, 3), base frame
+    sharp: bool = False
 
 
 @dataclass(frozen=True, eq=False)

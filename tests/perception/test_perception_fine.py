@@ -1,4 +1,5 @@
-"""The fine fit's rest prior: a part on a belt lies on one of its faces."""
+"""The fine fit: its rest prior (a part on a belt lies on one of its faces) and its outline
+(a sharp outline bounds each edge to its pixel pair)."""
 
 from __future__ import annotations
 
@@ -99,3 +100,83 @@ def test_the_wide_gates_stopping_early_leave_the_final_pose_where_running_them_o
         assert dt < 0.002 and dr < 0.002, (truth.name, dt, dr)
         et, er = pose_error(early.T_base_part, truth.T_base_object, model.symmetry_group)
         assert et < 0.05 and er < 0.1, (truth.name, et, er)
+
+
+def _bench_holder(model_cache):
+    from perception_scenes import REPO
+
+    from cell.config_loader import load_recipe
+    from cell.vision import model_spec
+    from sim_drivers import perception_bench as pb
+
+    specs = [model_spec(load_recipe(p)) for p in sorted((REPO / "configs" / "parts").glob("*.yaml"))]
+    return pb._Models(specs, model_cache)
+
+
+def test_the_interval_terms_leave_an_edge_inside_its_pair_unpulled_and_pull_one_outside():
+    half = np.full(5, 0.2)
+    d = np.array([-0.1, 0.0, 0.1, 0.3, 2.0])  # inside, inside, inside, beyond by 0.1, far beyond
+    r_eff, w = fine._interval_terms(d, half, sigma=0.12)  # the scatter a 0.2 mm interval makes
+    pull = r_eff * w  # the gradient
+    assert np.all(np.isfinite(pull)) and np.all(w > 0.0)
+    midpoint_pull = d / 0.12**2  # the midpoint model's pull on the same offsets
+    assert np.all(np.abs(pull[:3]) < 0.1 * np.abs(midpoint_pull[[0, 0, 2]]))  # (|d| = 0.1)
+    assert pull[3] > 10.0 * abs(pull[2])  # beyond its interval an edge is pulled back
+    assert 0.0 < pull[4] < pull[3] * 5.0  # ... and far beyond, robustly: bounded, not 20x
+    assert np.all(np.sign(pull) == np.sign(d))
+
+
+def test_the_interval_terms_become_the_midpoint_model_when_the_blur_outgrows_the_pair():
+    rng = np.random.default_rng(0)
+    d = rng.uniform(-0.3, 0.3, 200)
+    half = rng.uniform(0.05, 0.1, 200)
+    r_eff, w = fine._interval_terms(d, half, sigma=1.0)  # blur 1 mm over a 0.1 mm interval
+    assert r_eff == pytest.approx(d, rel=0.02, abs=1e-4)
+    assert np.all(w == pytest.approx(w[0], rel=0.02))  # every point weighted alike, by the blur
+
+
+def test_edge_observations_carry_their_pixel_pair_and_say_when_the_outline_is_sharp(model_cache):
+    from perception.detect import segment_scene
+    from sim_drivers import perception_bench as pb
+
+    holder = _bench_holder(model_cache)
+    camera_z = pb.T_BASE_CAMERA[:3, :3].T
+    for profile, sharp in (("structured_light", True), ("stereo", False), ("tof", False)):
+        scene = pb.make_scene(3, "single", holder, profile, seed=0)
+        seg = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT)
+        edges = max(seg.segments, key=lambda s: len(s.edges.points)).edges
+        assert edges.sharp is sharp, profile
+        assert edges.steps.shape == edges.points.shape
+        # one pixel along a row or a column of the image, at the point's depth
+        steps_cam = edges.steps @ camera_z.T
+        depth = (edges.points - pb.T_BASE_CAMERA[:3, 3]) @ camera_z[2]
+        assert np.allclose(np.abs(steps_cam[:, :2]).max(axis=1), depth / pb.CAMERA.fx, rtol=1e-9)
+        assert np.allclose(np.abs(steps_cam[:, :2]).min(axis=1), 0.0, atol=1e-12)
+        assert np.allclose(steps_cam[:, 2], 0.0, atol=1e-12)
+
+
+# Structured-light brackets whose outline runs near a low-order pixel slope (bench seed 0: scene 1
+# at 18.3 deg, near atan 1/3; scene 11 at 44.2 deg; scene 43 at 0.8 deg, along a row): fitted by
+# the midpoints they were turned 0.035-0.050 deg; by the intervals 0.008-0.038 deg.
+@pytest.mark.parametrize("index", [1, 11, 43])
+def test_a_sharp_outline_at_a_low_order_pixel_slope_turns_the_bracket_less(model_cache, monkeypatch, index):
+    from perception import detect as D
+    from sim_drivers import perception_bench as pb
+
+    holder = _bench_holder(model_cache)
+    scene = pb.make_scene(index, "single", holder, "structured_light", seed=0)
+    assert scene.parts[0].name == BRACKET.name
+
+    def rotation_error() -> float:
+        result = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models,
+                          pb.DETECT_PARAMS, expected_plane=pb.BELT)
+        scored = pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections], holder)
+        assert [o for _n, o, _r in scored["per_part"]] == ["success"]
+        return scored["errors"][0]["r_err_deg"]
+
+    by_intervals = rotation_error()
+    monkeypatch.setattr(D, "SHARP_OUTLINE_NOISE_MM", 0.0)  # every outline fitted by its midpoints
+    by_midpoints = rotation_error()
+    assert by_midpoints > 0.03, "precondition: the shared phase turns the midpoint fit"
+    assert by_intervals < 0.85 * by_midpoints
+    assert by_intervals < 0.04
