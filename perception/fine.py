@@ -87,6 +87,27 @@ def silhouette_edges(
     return e[sil], m, np.flatnonzero(sil)
 
 
+# A face turned this far or further from the camera (cos of the incidence below it) is not
+# returned, as FRONT_FACING_COS assumes; between the two a sensor returns some of it.
+GRAZING_COS = 0.1
+
+
+def beside_a_grazing_face(model: PartModel, camera_in_part: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Which silhouette samples (indices into model.edge_points) border a face seen at grazing
+    incidence that FRONT_FACING_COS calls turned away (cos in (GRAZING_COS, FRONT_FACING_COS]).
+
+    A sensor returns some of such a face (structured light fades out between 70 and 85 deg), so the
+    outline seen there lies anywhere across the face's projection, not on the edge. Measured in
+    structured-light clutter (seed 0): lines beside faces at cos 0.11-0.18 were seen 0.04-0.24 mm
+    beyond the edge, a third to a half of their pairs outside their interval; lines beside faces
+    at cos below 0.07 within 0.02 mm.
+    """
+    v = camera_in_part[None] - model.edge_points[idx]
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    turned = np.einsum("ikj,ij->ik", model.edge_face_normals[idx], v).min(axis=1)
+    return (turned > GRAZING_COS) & (turned <= FRONT_FACING_COS)
+
+
 def outer_silhouette(model: PartModel, camera_in_part: np.ndarray, e: np.ndarray, m: np.ndarray, step_mm: float = 0.3) -> np.ndarray:
     """Which silhouette samples border the background (the ray just beside them misses the part).
 
@@ -267,7 +288,8 @@ def refine(
     s_in = c_in = 0
     edge_points = edges.points if edges is not None else np.zeros((0, 3))
     # a sharp outline is fitted by its pairs' intervals at the finest gate (_interval_terms)
-    edge_steps = edges.steps if edges is not None and edges.sharp else None
+    sharp = edges is not None and edges.sharp
+    edge_steps = edges.steps if sharp else None
     if len(edge_points) > MAX_FIT_EDGES:
         every = int(np.ceil(len(edge_points) / MAX_FIT_EDGES))
         edge_points = edge_points[::every]
@@ -311,6 +333,9 @@ def refine(
             if len(e_gate):
                 if np.linalg.norm(cam - silhouette_from) > SILHOUETTE_REUSE_MM:
                     e, m, sil_idx = silhouette_edges(model, cam)
+                    if sharp:
+                        keep = ~beside_a_grazing_face(model, cam, sil_idx)
+                        e, m, sil_idx = e[keep], m[keep], sil_idx[keep]
                     silhouette_from = cam
                     sil_tree = cKDTree(e) if len(e) else None
                 if len(e):

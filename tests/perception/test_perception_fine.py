@@ -180,3 +180,47 @@ def test_a_sharp_outline_at_a_low_order_pixel_slope_turns_the_bracket_less(model
     assert by_midpoints > 0.03, "precondition: the shared phase turns the midpoint fit"
     assert by_intervals < 0.85 * by_midpoints
     assert by_intervals < 0.04
+
+
+def test_only_edges_beside_a_face_at_grazing_incidence_are_left_out(models):
+    model = models[BRACKET.name]
+    everywhere = np.arange(len(model.edge_points))
+    assert not fine.beside_a_grazing_face(model, np.array([0.0, 0.0, 600.0]), everywhere).any()  # above
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        cam = rng.normal(size=3)
+        cam *= 600.0 / np.linalg.norm(cam)
+        _e, _m, idx = fine.silhouette_edges(model, cam)
+        flagged = fine.beside_a_grazing_face(model, cam, idx)
+        v = cam[None] - model.edge_points[idx]
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        turned = np.einsum("ikj,ij->ik", model.edge_face_normals[idx], v).min(axis=1)
+        in_band = (turned > fine.GRAZING_COS) & (turned <= fine.FRONT_FACING_COS)
+        assert np.array_equal(flagged, in_band)
+
+
+# Structured-light clutter (bench seed 0): brackets away from the camera's axis show faces at
+# 78-84 deg that the sensor partly returns, and whose edges FRONT_FACING_COS calls the outline.
+# Fitted to those edges they were 0.07-0.13 mm off; without them within 0.02 mm.
+@pytest.mark.parametrize("index", [14, 26, 45])
+def test_a_bracket_beside_a_grazing_face_is_not_pulled_off_by_it(model_cache, monkeypatch, index):
+    from perception import detect as D
+    from sim_drivers import perception_bench as pb
+
+    holder = _bench_holder(model_cache)
+    scene = pb.make_scene(index, "clutter", holder, "structured_light", seed=0)
+
+    def bracket_errors() -> list[float]:
+        result = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models,
+                          pb.DETECT_PARAMS, expected_plane=pb.BELT)
+        scored = pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections], holder)
+        assert scored["false_positives"] == 0
+        assert "accepted_wrong" not in [o for _n, o, _r in scored["per_part"]]
+        return [e["t_err_mm"] for e in scored["errors"] if e["part"] == BRACKET.name and "t_err_mm" in e]
+
+    left_out = bracket_errors()
+    monkeypatch.setattr(fine, "GRAZING_COS", fine.FRONT_FACING_COS)  # no band: every edge fitted
+    fitted = bracket_errors()
+    assert max(fitted) > 0.07, "precondition: a bracket pulled off by a grazing face's edge"
+    assert max(left_out) < 0.03
+    assert len(left_out) >= len(fitted)
