@@ -87,25 +87,25 @@ def silhouette_edges(
     return e[sil], m, np.flatnonzero(sil)
 
 
-# A face turned this far or further from the camera (cos of the incidence below it) is not
-# returned, as FRONT_FACING_COS assumes; between the two a sensor returns some of it.
-GRAZING_COS = 0.1
+# Between these cosines of the incidence a face is partly returned (structured light fades out
+# between 70 and 85 deg); FRONT_FACING_COS, between them, calls it seen or turned away.
+GRAZING_COS, PARTLY_SEEN_COS = 0.1, 0.35
 
 
 def beside_a_grazing_face(model: PartModel, camera_in_part: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """Which silhouette samples (indices into model.edge_points) border a face seen at grazing
-    incidence that FRONT_FACING_COS calls turned away (cos in (GRAZING_COS, FRONT_FACING_COS]).
+    incidence (cos in (GRAZING_COS, PARTLY_SEEN_COS]).
 
-    A sensor returns some of such a face (structured light fades out between 70 and 85 deg), so the
-    outline seen there lies anywhere across the face's projection, not on the edge. Measured in
-    structured-light clutter (seed 0): lines beside faces at cos 0.11-0.18 were seen 0.04-0.24 mm
-    beyond the edge, a third to a half of their pairs outside their interval; lines beside faces
-    at cos below 0.07 within 0.02 mm.
+    A sensor returns some of such a face, so the outline seen there lies anywhere across the
+    face's projection, not on the edge. Measured in structured-light clutter (seeds 0-1): lines
+    beside faces at cos 0.11-0.18 (called turned away) were seen 0.04-0.24 mm beyond the edge, one
+    beside a face at 0.23 (called seen) 0.42 mm short of it, a third to two thirds of their pairs
+    outside their interval; lines beside faces at cos below 0.07 within 0.02 mm.
     """
     v = camera_in_part[None] - model.edge_points[idx]
     v /= np.linalg.norm(v, axis=1, keepdims=True)
-    turned = np.einsum("ikj,ij->ik", model.edge_face_normals[idx], v).min(axis=1)
-    return (turned > GRAZING_COS) & (turned <= FRONT_FACING_COS)
+    cos = np.einsum("ikj,ij->ik", model.edge_face_normals[idx], v)
+    return np.any((cos > GRAZING_COS) & (cos <= PARTLY_SEEN_COS), axis=1)
 
 
 def outer_silhouette(model: PartModel, camera_in_part: np.ndarray, e: np.ndarray, m: np.ndarray, step_mm: float = 0.3) -> np.ndarray:

@@ -184,8 +184,9 @@ def test_a_sharp_outline_at_a_low_order_pixel_slope_turns_the_bracket_less(model
 
 def test_only_edges_beside_a_face_at_grazing_incidence_are_left_out(models):
     model = models[BRACKET.name]
-    everywhere = np.arange(len(model.edge_points))
-    assert not fine.beside_a_grazing_face(model, np.array([0.0, 0.0, 600.0]), everywhere).any()  # above
+    above = np.array([0.0, 0.0, 600.0])  # the walls at 3-7 deg from the view: none left out
+    _e, _m, idx = fine.silhouette_edges(model, above)
+    assert fine.beside_a_grazing_face(model, above, idx).mean() < 0.01  # (the bend's small facets)
     rng = np.random.default_rng(0)
     for _ in range(20):
         cam = rng.normal(size=3)
@@ -194,9 +195,12 @@ def test_only_edges_beside_a_face_at_grazing_incidence_are_left_out(models):
         flagged = fine.beside_a_grazing_face(model, cam, idx)
         v = cam[None] - model.edge_points[idx]
         v /= np.linalg.norm(v, axis=1, keepdims=True)
-        turned = np.einsum("ikj,ij->ik", model.edge_face_normals[idx], v).min(axis=1)
-        in_band = (turned > fine.GRAZING_COS) & (turned <= fine.FRONT_FACING_COS)
-        assert np.array_equal(flagged, in_band)
+        cos = np.einsum("ikj,ij->ik", model.edge_face_normals[idx], v)
+        # a silhouette edge has one face seen and one turned away: either may be the grazing one
+        assert np.all((cos[:, 0] > fine.FRONT_FACING_COS) != (cos[:, 1] > fine.FRONT_FACING_COS))
+        grazing = (cos > fine.GRAZING_COS) & (cos <= fine.PARTLY_SEEN_COS)
+        assert np.array_equal(flagged, grazing.any(axis=1))
+        assert flagged.any() or not grazing.any()
 
 
 # Structured-light clutter (bench seed 0): brackets away from the camera's axis show faces at
@@ -219,7 +223,7 @@ def test_a_bracket_beside_a_grazing_face_is_not_pulled_off_by_it(model_cache, mo
         return [e["t_err_mm"] for e in scored["errors"] if e["part"] == BRACKET.name and "t_err_mm" in e]
 
     left_out = bracket_errors()
-    monkeypatch.setattr(fine, "GRAZING_COS", fine.FRONT_FACING_COS)  # no band: every edge fitted
+    monkeypatch.setattr(fine, "GRAZING_COS", fine.PARTLY_SEEN_COS)  # no band: every edge fitted
     fitted = bracket_errors()
     assert max(fitted) > 0.07, "precondition: a bracket pulled off by a grazing face's edge"
     assert max(left_out) < 0.03
