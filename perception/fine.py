@@ -158,7 +158,8 @@ def _phase_weight(edge_dirs_part: np.ndarray, T_part_base: np.ndarray, T_base_ca
 # The interval likelihood gives the phases no pull while they are within their pairs.
 SHARP_BLUR_FLOOR = 0.15  # the blur s is at least this share of the median half-interval
 # A weak pull to the midpoints keeps the step defined where every interval is satisfied (the
-# likelihood is flat there); 0.0-0.2 gave the same poses within 0.003 deg (25 brackets).
+# likelihood is flat there); 0.02 and 0.2 gave the same errors within 0.001 mm / 0.001 deg on
+# average (35 brackets in structured-light clutter).
 MIDPOINT_SHARE = 0.02
 
 
@@ -379,7 +380,8 @@ def refine(
                 break
             if k < len(gates_mm) - 1 and _largest_motion_mm(xi, reach_mm) < WIDE_GATE_STOP_SHARE * gate:
                 break  # well inside the next gate's reach: that gate goes on from here
-            if np.all(np.abs(xi) < STOP_SIGMA_RATIO * _formal_sigma(H_sigma + 1e-9 * np.trace(H_sigma) * np.eye(6))):
+            resolvable = _formal_sigma(H_sigma + 1e-9 * np.trace(H_sigma) * np.eye(6))
+            if np.all(np.abs(xi) < STOP_SIGMA_RATIO * resolvable):
                 # steps far below what the data can resolve: noise being chased
                 converged = True
                 break

@@ -131,7 +131,8 @@ class EdgeObservations:
     steps: for each point, the vector from its pair's first pixel to the second (one pixel along a
     row or a column, at the point's depth). sharp: the sensor resolves a step within a pixel, so
     the edge lies somewhere between the two pixel centres, not scattered about their midpoint
-    (fine.refine then bounds it to that interval).
+    (fine.refine then bounds it to that interval, and leaves out edges beside a face seen at
+    grazing incidence, which such a sensor returns in part).
     """
 
     points: np.ndarray  # (K, 3)

@@ -204,8 +204,8 @@ def test_only_edges_beside_a_face_at_grazing_incidence_are_left_out(models):
 
 
 # Structured-light clutter (bench seed 0): brackets away from the camera's axis show faces at
-# 78-84 deg that the sensor partly returns, and whose edges FRONT_FACING_COS calls the outline.
-# Fitted to those edges they were 0.07-0.13 mm off; without them within 0.02 mm.
+# 70-84 deg that the sensor partly returns, beside edges the model calls the outline. Fitted to
+# those edges they were 0.07-0.13 mm off; without them within 0.02 mm.
 @pytest.mark.parametrize("index", [14, 26, 45])
 def test_a_bracket_beside_a_grazing_face_is_not_pulled_off_by_it(model_cache, monkeypatch, index):
     from perception import detect as D
