@@ -59,21 +59,30 @@ def _formal_sigma(H: np.ndarray) -> np.ndarray:
         return np.full(6, np.inf)
 
 
+def _towards_camera(points: np.ndarray, camera_in_part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit vectors from the points to the camera, and the distances."""
+    v = camera_in_part[None] - points
+    dist = np.linalg.norm(v, axis=1)
+    return v / dist[:, None], dist
+
+
 def silhouette_edges(
-    model: PartModel, camera_in_part: np.ndarray, check_visibility: bool = True
+    model: PartModel, camera_in_part: np.ndarray, check_visibility: bool = True, leave_out_grazing: bool = False
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Model edge samples that form the silhouette seen from `camera_in_part`, with their image-plane
     normal m (unit, perpendicular to the edge and to the viewing ray), both in the part frame, and
-    their indices into model.edge_points."""
+    their indices into model.edge_points. leave_out_grazing: without the samples beside a face seen
+    at grazing incidence (beside_a_grazing_face)."""
     e = model.edge_points
     if len(e) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
-    v = camera_in_part[None] - e
-    dist = np.linalg.norm(v, axis=1)
-    v /= dist[:, None]
+    v, dist = _towards_camera(e, camera_in_part)
     f1 = np.einsum("ij,ij->i", model.edge_face_normals[:, 0], v) > FRONT_FACING_COS
     f2 = np.einsum("ij,ij->i", model.edge_face_normals[:, 1], v) > FRONT_FACING_COS
     sil = f1 != f2
+    if leave_out_grazing and sil.any():
+        idx = np.flatnonzero(sil)  # (before the visibility test: no rays for what is left out)
+        sil[idx[beside_a_grazing_face(model, camera_in_part, idx)]] = False
     if check_visibility and sil.any():
         idx = np.flatnonzero(sil)
         rays = np.empty((idx.size, 6), dtype=np.float32)
@@ -102,8 +111,7 @@ def beside_a_grazing_face(model: PartModel, camera_in_part: np.ndarray, idx: np.
     beside a face at 0.23 (called seen) 0.42 mm short of it, a third to two thirds of their pairs
     outside their interval; lines beside faces at cos below 0.07 within 0.02 mm.
     """
-    v = camera_in_part[None] - model.edge_points[idx]
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    v, _ = _towards_camera(model.edge_points[idx], camera_in_part)
     cos = np.einsum("ikj,ij->ik", model.edge_face_normals[idx], v)
     return np.any((cos > GRAZING_COS) & (cos <= PARTLY_SEEN_COS), axis=1)
 
@@ -199,7 +207,7 @@ def _robust_scale(r: np.ndarray, floor: float) -> float:
     return max(1.4826 * float(np.median(np.abs(r - np.median(r)))), floor)
 
 
-def _accumulate(q: np.ndarray, n: np.ndarray, r: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _jacobian(q: np.ndarray, n: np.ndarray) -> np.ndarray:
     # d r / d (omega, tau) for q' = q + omega x q + tau: (q x n, n), the cross product written out
     # into J (np.cross and np.hstack cost a fifth more, on every iteration of every fit)
     J = np.empty((len(q), 6))
@@ -207,8 +215,16 @@ def _accumulate(q: np.ndarray, n: np.ndarray, r: np.ndarray, w: np.ndarray) -> t
     J[:, 1] = q[:, 2] * n[:, 0] - q[:, 0] * n[:, 2]
     J[:, 2] = q[:, 0] * n[:, 1] - q[:, 1] * n[:, 0]
     J[:, 3:] = n
+    return J
+
+
+def _normal_equations(J: np.ndarray, r: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Jw = J * w[:, None]
     return Jw.T @ J, Jw.T @ r
+
+
+def _accumulate(q: np.ndarray, n: np.ndarray, r: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return _normal_equations(_jacobian(q, n), r, w)
 
 
 def _rest_prior(model: PartModel, belt: Plane, T_base_part: np.ndarray, sigma_mm: float) -> tuple[np.ndarray, np.ndarray]:
@@ -333,10 +349,7 @@ def refine(
             # contour: scene silhouette points against the model's silhouette edges for this pose
             if len(e_gate):
                 if np.linalg.norm(cam - silhouette_from) > SILHOUETTE_REUSE_MM:
-                    e, m, sil_idx = silhouette_edges(model, cam)
-                    if sharp:
-                        keep = ~beside_a_grazing_face(model, cam, sil_idx)
-                        e, m, sil_idx = e[keep], m[keep], sil_idx[keep]
+                    e, m, sil_idx = silhouette_edges(model, cam, leave_out_grazing=sharp)
                     silhouette_from = cam
                     sil_tree = cKDTree(e) if len(e) else None
                 if len(e):
@@ -350,14 +363,15 @@ def refine(
                         sigma = _robust_scale(rc, contour_floor_mm)
                         w = 1.0 / (1.0 + (rc / (CAUCHY_K * sigma)) ** 2) / sigma**2
                         phase = _phase_weight(model.edge_dirs[sil_idx[j[okc]]], T_part_base, T_base_camera)
-                        Hc, gc = _accumulate(b[okc], mm, rc, w * phase)
+                        Jc = _jacobian(b[okc], mm)
+                        Hc, gc = _normal_equations(Jc, rc, w * phase)
                         H_sigma += Hc
                         if steps_gate is not None:
                             # each pair's interval along the edge normal: half its step, projected
                             st = steps_gate[okc] @ T_part_base[:3, :3].T
                             half = 0.5 * np.abs(np.einsum("ij,ij->i", mm, st))
                             r_eff, w_eff = _interval_terms(rc, half, sigma)
-                            Hc, gc = _accumulate(b[okc], mm, r_eff, w_eff * phase)
+                            Hc, gc = _normal_equations(Jc, r_eff, w_eff * phase)
                         Htot += Hc
                         gtot += gc
                         c_rmse = float(np.sqrt(np.mean(rc**2)))

@@ -8,19 +8,9 @@ from __future__ import annotations
 from collections import Counter
 
 import pytest
-from perception_scenes import REPO
 
-from cell.config_loader import load_recipe
-from cell.vision import model_spec
 from perception.detect import OVERSIZE_RATIO, detect, segment_scene
 from sim_drivers import perception_bench as pb
-
-
-@pytest.fixture(scope="module")
-def holder(model_cache):
-    """The demo recipes, as `cell bench perception` loads them."""
-    specs = [model_spec(load_recipe(p)) for p in sorted((REPO / "configs" / "parts").glob("*.yaml"))]
-    return pb._Models(specs, model_cache)
 
 
 def _segments(scene, holder):

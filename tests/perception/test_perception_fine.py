@@ -31,18 +31,12 @@ def test_the_rest_prior_alone_puts_the_resting_face_on_the_belt(models, axis, de
     assert abs(support_gap(model, T, BELT)) < 0.005
 
 
-def test_a_bracket_on_its_side_next_to_neighbours_is_held_flat_by_the_belt(model_cache):
+def test_a_bracket_on_its_side_next_to_neighbours_is_held_flat_by_the_belt(holder):
     """Stereo clutter: the thin walls of a bracket on its side are mostly mixed pixels, and without
     the prior the fit tilts it by ~0.9 deg, which the rest check rejects. With it, it is found."""
-    from perception_scenes import REPO
-
-    from cell.config_loader import load_recipe
-    from cell.vision import model_spec
     from perception.detect import detect
     from sim_drivers import perception_bench as pb
 
-    specs = [model_spec(load_recipe(p)) for p in sorted((REPO / "configs" / "parts").glob("*.yaml"))]
-    holder = pb._Models(specs, model_cache)
     scene = pb.make_scene(19, "clutter", holder, "stereo", seed=0)
     target = next(t for t in scene.parts if t.object_id == 4)
     assert target.name == BRACKET.name and abs(target.T_base_object[2, 2]) < 0.1, "precondition: on its side"
@@ -60,20 +54,14 @@ def test_a_bracket_on_its_side_next_to_neighbours_is_held_flat_by_the_belt(model
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_the_wide_gates_stopping_early_leave_the_final_pose_where_running_them_out_does(model_cache, monkeypatch, seed):
+def test_the_wide_gates_stopping_early_leave_the_final_pose_where_running_them_out_does(holder, monkeypatch, seed):
     """The wider gates only bring a pose into the finest gate's basin: stopping them once a step
     moves the part by 1 % of the gate costs no more iterations and ends on the pose that running them to
     convergence gives (structured-light singles, starts 3 mm and 3 deg off the truth)."""
-    from perception_scenes import REPO
-
-    from cell.config_loader import load_recipe
-    from cell.vision import model_spec
     from perception.detect import FAST_GATES, segment_scene
     from perception.geometry import pose_error
     from sim_drivers import perception_bench as pb
 
-    specs = [model_spec(load_recipe(p)) for p in sorted((REPO / "configs" / "parts").glob("*.yaml"))]
-    holder = pb._Models(specs, model_cache)
     rng = np.random.default_rng(seed)
     for index in range(2):  # a blank and a bracket
         scene = pb.make_scene(index, "single", holder, "structured_light", seed)
@@ -102,17 +90,6 @@ def test_the_wide_gates_stopping_early_leave_the_final_pose_where_running_them_o
         assert et < 0.05 and er < 0.1, (truth.name, et, er)
 
 
-def _bench_holder(model_cache):
-    from perception_scenes import REPO
-
-    from cell.config_loader import load_recipe
-    from cell.vision import model_spec
-    from sim_drivers import perception_bench as pb
-
-    specs = [model_spec(load_recipe(p)) for p in sorted((REPO / "configs" / "parts").glob("*.yaml"))]
-    return pb._Models(specs, model_cache)
-
-
 def test_the_interval_terms_leave_an_edge_inside_its_pair_unpulled_and_pull_one_outside():
     half = np.full(5, 0.2)
     d = np.array([-0.1, 0.0, 0.1, 0.3, 2.0])  # inside, inside, inside, beyond by 0.1, far beyond
@@ -135,11 +112,10 @@ def test_the_interval_terms_become_the_midpoint_model_when_the_blur_outgrows_the
     assert np.all(w == pytest.approx(w[0], rel=0.02))  # every point weighted alike, by the blur
 
 
-def test_edge_observations_carry_their_pixel_pair_and_say_when_the_outline_is_sharp(model_cache):
+def test_edge_observations_carry_their_pixel_pair_and_say_when_the_outline_is_sharp(holder):
     from perception.detect import segment_scene
     from sim_drivers import perception_bench as pb
 
-    holder = _bench_holder(model_cache)
     camera_z = pb.T_BASE_CAMERA[:3, :3].T
     for profile, sharp in (("structured_light", True), ("stereo", False), ("tof", False)):
         scene = pb.make_scene(3, "single", holder, profile, seed=0)
@@ -159,11 +135,10 @@ def test_edge_observations_carry_their_pixel_pair_and_say_when_the_outline_is_sh
 # at 18.3 deg, near atan 1/3; scene 11 at 44.2 deg; scene 43 at 0.8 deg, along a row): fitted by
 # the midpoints they were turned 0.035-0.050 deg; by the intervals 0.008-0.038 deg.
 @pytest.mark.parametrize("index", [1, 11, 43])
-def test_a_sharp_outline_at_a_low_order_pixel_slope_turns_the_bracket_less(model_cache, monkeypatch, index):
+def test_a_sharp_outline_at_a_low_order_pixel_slope_turns_the_bracket_less(holder, monkeypatch, index):
     from perception import detect as D
     from sim_drivers import perception_bench as pb
 
-    holder = _bench_holder(model_cache)
     scene = pb.make_scene(index, "single", holder, "structured_light", seed=0)
     assert scene.parts[0].name == BRACKET.name
 
@@ -207,11 +182,10 @@ def test_only_edges_beside_a_face_at_grazing_incidence_are_left_out(models):
 # 70-84 deg that the sensor partly returns, beside edges the model calls the outline. Fitted to
 # those edges they were 0.07-0.13 mm off; without them within 0.02 mm.
 @pytest.mark.parametrize("index", [14, 26, 45])
-def test_a_bracket_beside_a_grazing_face_is_not_pulled_off_by_it(model_cache, monkeypatch, index):
+def test_a_bracket_beside_a_grazing_face_is_not_pulled_off_by_it(holder, monkeypatch, index):
     from perception import detect as D
     from sim_drivers import perception_bench as pb
 
-    holder = _bench_holder(model_cache)
     scene = pb.make_scene(index, "clutter", holder, "structured_light", seed=0)
 
     def bracket_errors() -> list[float]:

@@ -6,19 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from perception_scenes import REPO
 
-from cell.config_loader import load_recipe
-from cell.vision import model_spec
 from perception import detect as D
 from perception.geometry import transform_points
 from sim_drivers import perception_bench as pb
-
-
-@pytest.fixture(scope="module")
-def holder(model_cache):
-    specs = [model_spec(load_recipe(p)) for p in sorted((REPO / "configs" / "parts").glob("*.yaml"))]
-    return pb._Models(specs, model_cache)
 
 
 def _truth_silhouette_error(scene, holder, smooth: bool) -> tuple[float, float]:

@@ -10,10 +10,8 @@ import dataclasses
 
 import numpy as np
 import pytest
-from perception_scenes import REPO, bench_outcomes, box_object, demo_scene
+from perception_scenes import bench_outcomes, box_object, demo_scene
 
-from cell.config_loader import load_recipe
-from cell.vision import model_spec
 from perception import detect as D
 from perception import smear, sweep
 from perception.geometry import pose, pose_error, rotation_about, transform_points
@@ -23,11 +21,6 @@ from sim_drivers.sensor_model import PROFILES, SceneObject, render_frame
 BRACKET = "l_bracket_80x50x40"
 BLANK = "blank_100x100x5"
 
-
-@pytest.fixture(scope="module")
-def holder(model_cache):
-    specs = [model_spec(load_recipe(p)) for p in sorted((REPO / "configs" / "parts").glob("*.yaml"))]
-    return pb._Models(specs, model_cache)
 
 
 def _on_its_side(holder, seed: int):

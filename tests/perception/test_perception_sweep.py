@@ -7,11 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from perception_scenes import REPO, bench_outcomes
+from perception_scenes import bench_outcomes
 from scipy import ndimage
 
-from cell.config_loader import load_recipe
-from cell.vision import model_spec
 from perception import detect as D
 from perception import smear, sweep
 from perception.geometry import pose_error
@@ -19,11 +17,6 @@ from sim_drivers import perception_bench as pb
 
 BRACKET = "l_bracket_80x50x40"
 
-
-@pytest.fixture(scope="module")
-def holder(model_cache):
-    specs = [model_spec(load_recipe(p)) for p in sorted((REPO / "configs" / "parts").glob("*.yaml"))]
-    return pb._Models(specs, model_cache)
 
 
 def test_the_misfit_by_fft_is_the_misfit_summed_at_every_shift():
