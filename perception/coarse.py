@@ -40,7 +40,7 @@ class SceneFeatures:
 class Hypothesis:
     T_base_part: np.ndarray
     score: float  # source-specific, higher is better
-    source: str  # "yaw", "ransac" or "sweep"
+    source: str  # "yaw", "recentred", "ransac" or "sweep"
 
 
 def _cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
@@ -113,12 +113,13 @@ class _HeightRaster:
     def hit_share(self, points: np.ndarray, thetas: np.ndarray, centre_from: np.ndarray,
                   centre_to: np.ndarray, gate_z: float) -> np.ndarray:
         """(K,) share of `points` that land on a surface of the raster when turned about z by each
-        theta with centre_from moved onto centre_to."""
+        theta with centre_from moved onto centre_to ((2,), or (K, 2): one per theta)."""
         c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
         x = points[:, 0] - centre_from[0]
         y = points[:, 1] - centre_from[1]
-        cell = self._padded_index(c * x - s * y + centre_to[0], 0) * self._padded_width
-        cell += self._padded_index(s * x + c * y + centre_to[1], 1)
+        to = np.asarray(centre_to, dtype=np.float64).reshape(-1, 2)  # one centre, or one per placement
+        cell = self._padded_index(c * x - s * y + to[:, :1], 0) * self._padded_width
+        cell += self._padded_index(s * x + c * y + to[:, 1:], 1)
         highest, lowest = self._window(gate_z)
         z = points[:, 2]
         return ((z <= highest[cell]) & (z >= lowest[cell])).mean(axis=1)
@@ -137,6 +138,39 @@ def _f1(P: np.ndarray, M: np.ndarray, scene: _HeightRaster, template: _HeightRas
     a = template.hit_share(P, -thetas, cP, cM, gate_z)
     b = scene.hit_share(M, thetas, cM, cP, gate_z)
     return 2 * a * b / np.maximum(a + b, 1e-9)
+
+
+RECENTRE_REACH_MM = 14.0
+RECENTRED = "recentred"
+
+
+def _f1_shifted(P, M, scene, template, theta, cP, cM, gate_z, shifts):
+    """(K,) F1 of the placement at yaw theta moved by each of shifts ((K, 2), plane xy)."""
+    thetas = np.full(len(shifts), theta)
+    back = _rot_z(np.array([-theta]))[0][:2, :2]
+    # the segment turned onto the template: p -> R(-theta) (p - cP - d) + cM
+    a = template.hit_share(P, -thetas, cP, cM - shifts @ back.T, gate_z)
+    b = scene.hit_share(M, thetas, cM, cP + shifts, gate_z)
+    return 2 * a * b / np.maximum(a + b, 1e-9)
+
+
+def _recentred(P, M, scene, template, theta, cP, cM, gate_z, yaw_offsets, cell):
+    """(F1, yaw, xy shift) of a placement moved to its best F1 within RECENTRE_REACH_MM, on a grid
+    of two cells, then of one cell around its best, turned again after each.
+
+    Centroids align only when the segment holds all of its part: of a bracket whose end went to
+    its neighbour's segment, the centroid was 7 mm from the part's, and refinement from there
+    stopped 6 mm off."""
+    shift = np.zeros(2)
+    for step, reach in ((2 * cell, RECENTRE_REACH_MM), (cell, 2 * cell)):
+        g = np.arange(-reach, reach + 1e-9, step)
+        shifts = shift + np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1).reshape(-1, 2)
+        shift = shifts[int(np.argmax(_f1_shifted(P, M, scene, template, theta, cP, cM, gate_z, shifts)))]
+        local = theta + yaw_offsets
+        f_local = _f1(P, M, scene, template, local, cP + shift, cM, gate_z)
+        best = int(np.argmax(f_local))
+        theta = float(local[best])
+    return float(f_local[best]), theta, shift
 
 
 YAW_GRID_POINTS = 400  # points per side scored on the full yaw grid
@@ -169,6 +203,7 @@ def yaw_hypotheses(
     step_deg: float = 5.0,
     count: int = 4,
     gate_mm: float = 4.5,
+    recentre: bool = False,
 ) -> list[Hypothesis]:
     """Best (stable pose, yaw, xy) placements of the model on the plane under the segment.
 
@@ -176,6 +211,9 @@ def yaw_hypotheses(
     lands on the template" and "template point lands on the segment", so a template that is too
     large or too small for the segment scores low either way. xy comes from aligning centroids;
     yaw from a grid, then a finer local grid around every peak.
+    recentre: each placement is then moved in xy to its best F1 (within RECENTRE_REACH_MM) and
+    turned again there (_recentred), for a segment that holds only part of its part; those it
+    moved or turned have the source RECENTRED, the others are the centred ones.
     """
     if len(points_base) < 10:
         return []
@@ -200,22 +238,29 @@ def yaw_hypotheses(
         peaks = np.flatnonzero((f1 >= np.roll(f1, 1)) & (f1 > np.roll(f1, -1)))
         peaks_all += [(float(f1[k]), float(thetas[k]), s) for k in peaks]
     peaks_all.sort(key=lambda x: -x[0])
-    found: list[tuple[float, float, int]] = []
+    found: list[tuple[float, float, int, np.ndarray]] = []
     for _, theta0, s in peaks_all[:count]:
         template, M, cM = rasters[s]
         local = theta0 + fine_offsets
         f_local = _f1(P, M, scene, template, local, cP, cM, gate_mm)
         best = int(np.argmax(f_local))
-        found.append((float(f_local[best]), float(local[best]), s))
+        score, theta, shift = float(f_local[best]), float(local[best]), np.zeros(2)
+        source = "yaw"
+        if recentre:
+            centred_theta = theta
+            score, theta, shift = _recentred(P, M, scene, template, theta, cP, cM, gate_mm, fine_offsets, cell)
+            if shift.any() or theta != centred_theta:
+                source = RECENTRED
+        found.append((score, theta, s, shift, source))
     found.sort(key=lambda x: -x[0])
     out = []
-    for score, theta, s in found[:count]:
+    for score, theta, s, shift, source in found[:count]:
         cM = rasters[s][2]
         Rz = _rot_z(np.array([theta]))[0]
         T_plane_rest = np.eye(4)
         T_plane_rest[:3, :3] = Rz
-        T_plane_rest[:2, 3] = cP - Rz[:2, :2] @ cM
-        out.append(Hypothesis(T_base_plane @ T_plane_rest @ model.stable_poses[s], score, "yaw"))
+        T_plane_rest[:2, 3] = cP + shift - Rz[:2, :2] @ cM
+        out.append(Hypothesis(T_base_plane @ T_plane_rest @ model.stable_poses[s], score, source))
     return out
 
 

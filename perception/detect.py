@@ -706,6 +706,7 @@ JOIN_TRIES = 2  # ... the smallest ones first, at most this many
 CARVE_MIN_FITNESS = 0.6  # a rejected pose explaining this share of its segment ...
 CARVE_MIN_INLIERS = 0.6  # ... and seen where it predicts surface: its silhouette carves the segment
 JOIN_MIN_FITNESS = 0.95  # share of a joined segment the accepted part explains: one part, nothing else
+TRIM_SHARE = 0.1  # a rejected segment this much claimed by parts found since is matched without them
 JOIN_MIN_SHARE = 0.6  # ... or the share of each joined fragment it claims (and the rest is matched again)
 
 
@@ -779,6 +780,7 @@ class _Work:
     segment: SceneSegment
     cut_depth: int = 0  # next SPLIT_ERODE_PX index to try when it is rejected
     carved: bool = False  # a piece carved by a near miss's silhouette is not carved again
+    claimed_px: int = 0  # of its pixels, those accepted parts claimed when it was made
 
 
 def _smear_frame(depth, camera, T_base_camera, seg: SceneSegmentation) -> smear.Frame | None:
@@ -795,13 +797,15 @@ class _FrameMatcher:
     Clusters are not parts: touching parts merge into one, a tall part's top can come apart from
     its base (the wall between hides the belt). So, per segment, best first:
     - accepted: the part claims its silhouette; what of the segment it leaves is matched again;
+    - rejected, and claimed TRIM_SHARE or more by parts found since: matched again without them;
     - rejected: it is cut in the image at ever deeper erosions, and the pieces are matched; a
       segment that does not cut is tried joined with a nearby fragment (on a sensor that smears
       tall steps, the union through the smear too), then carved by the
       silhouette of its best pose if that pose explains most of it; on a sensor that smears
       tall steps it is then fitted through the smear (perception.smear, from its best poses or
       perception.sweep's, which are first refined and verified as the normal path's are), and
-      carved at that fit if the fit sees through nowhere;
+      carved at that fit if the fit sees through nowhere; last, it is refined from the yaw
+      search's placements moved to their best xy (_match_recentred);
     - mostly claimed by an accepted part: a fragment of it, dropped.
     """
 
@@ -873,12 +877,15 @@ class _FrameMatcher:
         best, cands, ms = self._match_segment(segment)
         if best is not None:
             return self._accept_rest(segment, best, ms, segment.pixels)
+        trimmed = self._trimmed(work)
+        if trimmed is not None:
+            return trimmed
         if "oversize_mm" not in ms:
             pieces, next_depth = _cut_pieces(segment.pixels, self.depth.shape, self.params.min_cluster_points,
                                              work.cut_depth)
             built = self._build(pieces, segment.pixels)
             if built:  # the pieces stand for the segment: no rejection for it
-                return [_Work(p, next_depth) for p in built]
+                return self._works(built, next_depth)
             rest = self._join(segment)
             if rest is not None:
                 return rest
@@ -895,8 +902,46 @@ class _FrameMatcher:
                     rest = self._carve_by_smeared(segment, smeared, ms)
                     if rest is not None:
                         return rest
+            recentred = self._match_recentred(segment)
+            if recentred is not None:
+                return self._accept_rest(segment, recentred, ms, segment.pixels)
         self.rejected.append((segment, cands, ms))
         return []
+
+    def _claimed_px(self, pixels: np.ndarray) -> int:
+        return int(np.count_nonzero(self.claimed.ravel()[pixels]))
+
+    def _works(self, segments: list[SceneSegment], cut_depth: int = 0, carved: bool = False) -> list[_Work]:
+        return [_Work(s, cut_depth, carved, self._claimed_px(s.pixels)) for s in segments]
+
+    def _trimmed(self, work: _Work) -> list[_Work] | None:
+        """A rejected segment that parts accepted since it was made claim TRIM_SHARE or more of:
+        the work of its unclaimed pieces, or None. A cut leaves a part's end in its neighbour's
+        piece, and once the part is found there that end only pulls the neighbour's fit off."""
+        pixels = work.segment.pixels
+        # a piece's foreground is what segment_image makes of its pixels, claimed ones among them
+        # at times (a time-of-flight piece trimmed again and again grew back the same 109 pixels)
+        if self._claimed_px(pixels) - work.claimed_px < TRIM_SHARE * len(pixels):
+            return None
+        t = time.perf_counter()
+        rest = _unclaimed_pieces(pixels, self.claimed, self.params.min_cluster_points)
+        self.timings["claim"] += (time.perf_counter() - t) * 1e3
+        return self._works(self._build(rest, pixels), work.cut_depth, work.carved)
+
+    def _match_recentred(self, segment: SceneSegment) -> Candidate | None:
+        """The part found from the yaw search's placements moved to their best xy (coarse's
+        recentre), or None: a segment that holds only part of its part puts the centroids apart.
+        A placement the recentring leaves where it was has been refined already."""
+        t = time.perf_counter()
+        starts = [(m, h) for m in self.models
+                  for h in coarse.yaw_hypotheses(segment.points, m, self.seg.plane, self.params.yaw_step_deg,
+                                                 self.params.yaw_hypotheses, recentre=True)
+                  if h.source == coarse.RECENTRED and h.score >= self.params.ransac_min_yaw_score]
+        self.timings["coarse"] += (time.perf_counter() - t) * 1e3
+        if not starts:
+            return None
+        best, _, _ = self._match_segment(segment, sorted(starts, key=lambda mh: -mh[1].score))
+        return best
 
     def _match_smeared(self, segment: SceneSegment, cands: list[Candidate]) -> Candidate | None:
         """On a sensor that smears tall steps, a segment rejected by the normal path is fitted and
@@ -969,7 +1014,7 @@ class _FrameMatcher:
         self._accept(segment, best, ms)
         rest = _unclaimed_pieces(pixels, self.claimed, self.params.min_cluster_points)
         self.timings["claim"] += (time.perf_counter() - t) * 1e3
-        return [_Work(p) for p in self._build(rest, pixels)]
+        return self._works(self._build(rest, pixels))
 
     def _build(self, pieces: list[np.ndarray], whole: np.ndarray) -> list[SceneSegment]:
         """Segments for pieces of `whole` (the rest of it is where their outline cannot show)."""
@@ -1055,7 +1100,7 @@ class _FrameMatcher:
                 rest = segment.pixels[other & ~self.claimed.ravel()[segment.pixels]]
                 if len(rest) < min_pixels:
                     return []
-                return [_Work(b, len(SPLIT_ERODE_PX), carved=True) for b in self._build([rest], segment.pixels)]
+                return self._works(self._build([rest], segment.pixels), len(SPLIT_ERODE_PX), carved=True)
         self.labels.ravel()[segment.pixels] = saved
         return None
 
@@ -1093,7 +1138,7 @@ class _FrameMatcher:
         rest = segment.pixels[~inside & ~self.claimed.ravel()[segment.pixels]]
         if len(rest) < min_pixels:
             return []
-        return [_Work(b, len(SPLIT_ERODE_PX), carved=True) for b in self._build([rest], segment.pixels)]
+        return self._works(self._build([rest], segment.pixels), len(SPLIT_ERODE_PX), carved=True)
 
     def _explains_both(self, best: Candidate, a: SceneSegment, b: SceneSegment) -> bool:
         """Are both fragments mostly this part? A pose that verifies on the union while one of

@@ -8,7 +8,9 @@ from __future__ import annotations
 from collections import Counter
 
 import pytest
+from perception_scenes import bench_outcomes
 
+from perception import detect as D
 from perception.detect import OVERSIZE_RATIO, detect, segment_scene
 from sim_drivers import perception_bench as pb
 
@@ -159,3 +161,43 @@ def test_two_parts_no_cut_separates_are_carved_apart_by_the_near_miss_silhouette
     outcomes = dict(zip([t.object_id for t in scene.parts], _outcomes(scene, holder), strict=True))
     assert "accepted_wrong" not in outcomes.values(), outcomes
     assert outcomes[neighbour] == "success", outcomes
+
+
+def _found_where_the_normal_path_missed(holder, scene, seed, left_out):
+    """Object ids missed with `left_out` ((owner, attribute, stand-in)) patched into
+    perception.detect, and the outcomes and score without it."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(*left_out)
+        _, _, before = bench_outcomes(scene, holder, seed)
+    missed = {k for k, o in before.items() if o != "success"}
+    _, scored, outcomes = bench_outcomes(scene, holder, seed)
+    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+    assert "accepted_wrong" not in outcomes.values(), outcomes
+    return missed, outcomes, scored
+
+
+@pytest.mark.parametrize(("seed", "index"), [(2, 18), (2, 25), (1, 28)])
+def test_a_part_seen_in_part_is_found_from_placements_moved_onto_it(holder, seed, index):
+    """Structured-light clutter: a bracket whose end went to a neighbour's segment. The yaw search
+    aligns the segment's centroid with the model's, 7 mm apart for scene 18's; refined from there
+    the pose stops 6 mm along the part and is rejected (the precondition: without the recentred
+    starts). From the placements moved to their best footprint overlap it is found."""
+    scene = pb.make_scene(index, "clutter", holder, "structured_light", seed)
+    missed, outcomes, scored = _found_where_the_normal_path_missed(
+        holder, scene, seed, (D._FrameMatcher, "_match_recentred", lambda self, segment: None))
+    assert missed, "precondition: a part the centred placements miss"
+    assert all(outcomes[k] == "success" for k in missed), outcomes
+    errors = {t.object_id: e for t, (_, _, e) in zip(scene.parts, scored["per_part"], strict=True)}
+    assert all(errors[k]["t_err_mm"] < 0.05 and errors[k]["r_err_deg"] < 0.05 for k in missed), errors
+
+
+def test_a_segment_a_part_found_since_claims_a_piece_of_is_matched_without_it(holder):
+    """Structured-light clutter, seed 1, scene 29: two touching brackets are cut apart, and the
+    smaller piece keeps 1173 pixels of the larger one's end. The larger is found in its own piece;
+    the smaller piece, still holding that end, is rejected (the precondition: without the trim).
+    Matched again without the pixels the found part claims, the second bracket is found."""
+    scene = pb.make_scene(29, "clutter", holder, "structured_light", 1)
+    missed, outcomes, _ = _found_where_the_normal_path_missed(
+        holder, scene, 1, (D._FrameMatcher, "_trimmed", lambda self, work: None))
+    assert missed, "precondition: a part lost without the trim"
+    assert all(outcomes[k] == "success" for k in missed), outcomes

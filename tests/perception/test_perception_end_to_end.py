@@ -153,3 +153,28 @@ def test_a_segment_no_model_explains_is_rejected_without_the_ransac_fallback(mod
     res = run(models, frame.points, frame.depth)
     assert res.detections == [] and len(res.rejections) == 1
     assert res.timings_ms["features"] == 0.0  # FPFH (RANSAC only) never computed
+
+
+@pytest.mark.parametrize("yaw_deg", [10.0, 75.0, 200.0])
+def test_a_part_seen_in_part_is_placed_on_it_when_recentred(models, yaw_deg):
+    """A bracket flat on the belt with its last 20 mm cut off the segment (in clutter that end goes
+    to a neighbour's segment): aligned by centroids, the yaw search's right-turned placement lies
+    11 mm along the part; moved to its best footprint overlap (recentre), within 1 mm of it."""
+    model = models[BRACKET.name]
+    T = resting_pose(BRACKET.name, 455.0, -6.0, np.radians(yaw_deg))
+    frame, _ = render_frame(
+        [belt_object(), part_object(BRACKET.name, T, 1)], T_BASE_CAMERA, INTRINSICS, PROFILES["structured_light"],
+        np.random.default_rng(2),
+    )
+    points = segment_scene(frame.points, frame.depth, CAMERA, T_BASE_CAMERA, DEMO_PARAMS, BELT).segments[0].points
+    in_part = (points - T[:3, 3]) @ T[:3, :3]
+    seen = points[in_part[:, 0] < in_part[:, 0].max() - 20.0]
+
+    def nearest_right_turned(hypotheses) -> float:
+        errors = [pose_error(h.T_base_part, T, model.symmetry_group) for h in hypotheses]
+        return min(t for t, r in errors if r < 5.0)
+
+    centred = coarse.yaw_hypotheses(seen, model, BELT, 5.0, 4)
+    recentred = coarse.yaw_hypotheses(seen, model, BELT, 5.0, 4, recentre=True)
+    assert nearest_right_turned(centred) > 8.0, "precondition: the centroids lie apart"
+    assert nearest_right_turned(recentred) < 2.0

@@ -265,22 +265,30 @@ def test_a_fit_carved_out_on_a_distractor_must_explain_its_piece(holder):
     nearly all distractor. Judged through the smear alone, a bracket there passes (0.94 of the returns
     explained, the carve's own silhouette) while explaining 0.18 of the piece's pixels: without
     the fitness of the piece it is accepted where there is no part (the precondition). With it,
-    no bracket is accepted there and every part is found."""
+    no bracket is accepted there and every part is found. (The segment is now trimmed of a part
+    found since before it gets that far, so the trim is left out to reach the carve.)"""
     scene = pb.make_scene(38, "clutter", holder, "tof", 0)
     with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(D._FrameMatcher, "_trimmed", lambda self, work: None)
         mp.setattr(D, "_explains_its_piece", lambda found: True)
         _, unguarded, _ = bench_outcomes(scene, holder)
+        mp.undo()
+        mp.setattr(D._FrameMatcher, "_trimmed", lambda self, work: None)
+        result, guarded, outcomes = bench_outcomes(scene, holder)
     assert unguarded["false_positives"] >= 1, "precondition: a phantom bracket without the guard"
-    result, scored, outcomes = bench_outcomes(scene, holder)
-    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+    assert guarded["false_positives"] == 0 and guarded["distractors_accepted"] == 0
     assert set(outcomes.values()) == {"success"}, [r.reason for r in result.rejections]
+    _, scored, outcomes = bench_outcomes(scene, holder)
+    assert scored["false_positives"] == 0 and set(outcomes.values()) == {"success"}
 
 
 def test_a_part_already_found_is_not_carved_out_again(holder):
     """Time-of-flight clutter, seed 2, scene 7: bracket 3 is accepted, and a later segment holds
     bracket 4's pixels and some of bracket 3's. Carved at a smeared fit on bracket 3,
     the piece lies inside bracket 3's claimed silhouette: without the check it is accepted a
-    second time, 2.6 mm off (the precondition). With it, bracket 3 is found once."""
+    second time, 2.6 mm off (the precondition). With it, bracket 3 is found once. (The later
+    segment is now trimmed of bracket 3's pixels first, so the trim is left out to reach the
+    carve.)"""
     scene = pb.make_scene(7, "clutter", holder, "tof", 2)
     carve, found_already = D._FrameMatcher._carve_by_smeared, D._found_already
 
@@ -292,9 +300,15 @@ def test_a_part_already_found_is_not_carved_out_again(holder):
             D._found_already = found_already
 
     with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(D._FrameMatcher, "_trimmed", lambda self, work: None)
         mp.setattr(D._FrameMatcher, "_carve_by_smeared", carve_unchecked)
         _, unguarded, _ = bench_outcomes(scene, holder, seed=2)
+        mp.undo()
+        mp.setattr(D._FrameMatcher, "_trimmed", lambda self, work: None)
+        _, guarded, outcomes = bench_outcomes(scene, holder, seed=2)
     assert unguarded["false_positives"] >= 1, "precondition: a part found twice without the check"
+    assert guarded["false_positives"] == 0 and guarded["distractors_accepted"] == 0
+    assert "accepted_wrong" not in outcomes.values()
     _, scored, outcomes = bench_outcomes(scene, holder, seed=2)
     assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
     assert "accepted_wrong" not in outcomes.values()
