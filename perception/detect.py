@@ -707,6 +707,10 @@ CARVE_MIN_FITNESS = 0.6  # a rejected pose explaining this share of its segment 
 CARVE_MIN_INLIERS = 0.6  # ... and seen where it predicts surface: its silhouette carves the segment
 JOIN_MIN_FITNESS = 0.95  # share of a joined segment the accepted part explains: one part, nothing else
 TRIM_SHARE = 0.1  # a rejected segment this much claimed by parts found since is matched without them
+# a part found on a segment that holds less than half of what the camera sees of it (pixels where the
+# rendered part agrees with the depth, no part claims, and another segment has) waits for the rest of
+# the frame: the segment holding the rest may find it better
+FRAGMENT_SHARE = 0.5
 JOIN_MIN_SHARE = 0.6  # ... or the share of each joined fragment it claims (and the rest is matched again)
 
 
@@ -781,6 +785,7 @@ class _Work:
     cut_depth: int = 0  # next SPLIT_ERODE_PX index to try when it is rejected
     carved: bool = False  # a piece carved by a near miss's silhouette is not carved again
     claimed_px: int = 0  # of its pixels, those accepted parts claimed when it was made
+    deferred: bool = False  # matched again after the rest of the frame: it held a fragment of its part
 
 
 def _smear_frame(depth, camera, T_base_camera, seg: SceneSegmentation) -> smear.Frame | None:
@@ -797,6 +802,8 @@ class _FrameMatcher:
     Clusters are not parts: touching parts merge into one, a tall part's top can come apart from
     its base (the wall between hides the belt). So, per segment, best first:
     - accepted: the part claims its silhouette; what of the segment it leaves is matched again;
+      unless the segment holds less than FRAGMENT_SHARE of what is seen of the part: then it is
+      matched again after the rest of the frame, and accepted then (unless claimed by then);
     - rejected, and claimed TRIM_SHARE or more by parts found since: matched again without them;
     - rejected: it is cut in the image at ever deeper erosions, and the pieces are matched; a
       segment that does not cut is tried joined with a nearby fragment (on a sensor that smears
@@ -816,6 +823,8 @@ class _FrameMatcher:
         self.labels = _foreground_labels(seg.segments, self.depth.shape)
         self.claimed = np.zeros(self.depth.shape, dtype=bool)
         self.reach_px = seg.noise.edge_band_px + CLAIM_MARGIN_PX
+        self.tolerance_mm = frame_limits(params, seg.noise).tolerance_mm
+        self.later: list[_Work] = []
         self.by_label = {s.index + 1: s for s in seg.segments}
         self.next_index = len(seg.segments)
         self.derived = 0
@@ -830,6 +839,8 @@ class _FrameMatcher:
             if _found_already(work.segment.pixels, self.claimed):
                 continue  # a fragment of a part already found (a flange seen apart from its base)
             queue[0:0] = self._match(work)
+            if not queue:
+                queue, self.later = self.later, []
         self.rejected = [r for r in self.rejected if not _found_already(r[0].pixels, self.claimed)]
         self._polish_accepted()
 
@@ -876,6 +887,9 @@ class _FrameMatcher:
         segment = work.segment
         best, cands, ms = self._match_segment(segment)
         if best is not None:
+            if not work.deferred and self._seen_mostly_elsewhere(segment, best):
+                self.later.append(replace(work, deferred=True))
+                return []
             return self._accept_rest(segment, best, ms, segment.pixels)
         trimmed = self._trimmed(work)
         if trimmed is not None:
@@ -904,9 +918,29 @@ class _FrameMatcher:
                         return rest
             recentred = self._match_recentred(segment)
             if recentred is not None:
+                if not work.deferred and self._seen_mostly_elsewhere(segment, recentred):
+                    self.later.append(replace(work, deferred=True))
+                    return []
                 return self._accept_rest(segment, recentred, ms, segment.pixels)
         self.rejected.append((segment, cands, ms))
         return []
+
+    def _seen_mostly_elsewhere(self, segment: SceneSegment, found: Candidate) -> bool:
+        """Is less than FRAGMENT_SHARE of what the camera sees of the part found in its segment?
+        Seen: pixels of its rendering within the depth tolerance of the observed depth, and not
+        claimed by a part found already. (Stereo clutter: a bracket's 775-pixel end, left over
+        beside its neighbour, was matched before the segment holding the other 5651 pixels it was
+        seen at, and accepted 0.76 mm and 2.1 deg off.)"""
+        rendering = found.verdict.rendering
+        if rendering is None:
+            return False
+        v, u = np.nonzero(_silhouette_mask(rendering, self.depth.shape, 0))
+        seen = np.abs(self.depth[v, u] - rendering.depth[v - rendering.v0, u - rendering.u0]) < self.tolerance_mm
+        flat = v * self.depth.shape[1] + u
+        seen &= ~self.claimed.ravel()[flat]
+        own = np.zeros(self.depth.size, dtype=bool)
+        own[segment.pixels] = True
+        return np.count_nonzero(seen & own[flat]) < FRAGMENT_SHARE * np.count_nonzero(seen)
 
     def _claimed_px(self, pixels: np.ndarray) -> int:
         return int(np.count_nonzero(self.claimed.ravel()[pixels]))

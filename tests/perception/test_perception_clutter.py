@@ -7,10 +7,12 @@ from __future__ import annotations
 
 from collections import Counter
 
+import numpy as np
 import pytest
 from perception_scenes import bench_outcomes
 
 from perception import detect as D
+from perception import verify
 from perception.detect import OVERSIZE_RATIO, detect, segment_scene
 from sim_drivers import perception_bench as pb
 
@@ -201,3 +203,38 @@ def test_a_segment_a_part_found_since_claims_a_piece_of_is_matched_without_it(ho
         holder, scene, 1, (D._FrameMatcher, "_trimmed", lambda self, work: None))
     assert missed, "precondition: a part lost without the trim"
     assert all(outcomes[k] == "success" for k in missed), outcomes
+
+
+def _claim_less_what_is_in_front(self, segment, best, ms):
+    """A stand-in for _FrameMatcher._accept whose claim leaves out the pixels the camera saw more
+    than 1.5 mm in front of the part (a neighbour's end seen over it stays unclaimed)."""
+    r = best.verdict.rendering
+    h, w = r.depth.shape
+    seen = np.full((h, w), np.nan)
+    v0, u0 = max(r.v0, 0), max(r.u0, 0)
+    v1, u1 = min(r.v0 + h, self.depth.shape[0]), min(r.u0 + w, self.depth.shape[1])
+    seen[v0 - r.v0 : v1 - r.v0, u0 - r.u0 : u1 - r.u0] = self.depth[v0:v1, u0:u1]
+    behind = verify.Rendering(r.u0, r.v0, np.where(seen < r.depth - 1.5, np.inf, r.depth), None)
+    self.claimed |= D._silhouette_mask(behind, self.claimed.shape, self.reach_px)
+    self.accepted.append((segment, best, ms))
+
+
+def test_a_part_found_on_a_fragment_of_it_waits_for_the_segment_with_the_rest(holder):
+    """Stereo clutter, seed 1, scene 22: bracket 4's end is seen over bracket 7 and falls into its
+    segment. With a claim that leaves out what is seen in front of the claiming part (a stand-in),
+    that end is left over as a 775-pixel piece and matched first, before the segment holding the
+    5651 other pixels where the camera sees the bracket; accepted on the piece it is 0.76 mm and
+    2.1 deg off (the precondition, with the wait left out). Found on a segment holding less than
+    half of what is seen of it, the part waits for the rest of the frame, and is found from the
+    segment holding the rest."""
+    scene = pb.make_scene(22, "clutter", holder, "stereo", 1)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(D._FrameMatcher, "_accept", _claim_less_what_is_in_front)
+        mp.setattr(D._FrameMatcher, "_seen_mostly_elsewhere", lambda self, segment, found: False)
+        _, _, unguarded = bench_outcomes(scene, holder, 1)
+        mp.undo()
+        mp.setattr(D._FrameMatcher, "_accept", _claim_less_what_is_in_front)
+        _, scored, outcomes = bench_outcomes(scene, holder, 1)
+    assert "accepted_wrong" in unguarded.values(), "precondition: a part accepted wrong on a fragment of it"
+    assert set(outcomes.values()) == {"success"}, outcomes
+    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
