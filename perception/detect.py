@@ -706,12 +706,12 @@ JOIN_TRIES = 2  # ... the smallest ones first, at most this many
 CARVE_MIN_FITNESS = 0.6  # a rejected pose explaining this share of its segment ...
 CARVE_MIN_INLIERS = 0.6  # ... and seen where it predicts surface: its silhouette carves the segment
 JOIN_MIN_FITNESS = 0.95  # share of a joined segment the accepted part explains: one part, nothing else
+JOIN_MIN_SHARE = 0.6  # ... or the share of each joined fragment it claims (and the rest is matched again)
 TRIM_SHARE = 0.1  # a rejected segment this much claimed by parts found since is matched without them
 # a part found on a segment that holds less than half of what the camera sees of it (pixels where the
 # rendered part agrees with the depth, no part claims, and another segment has) waits for the rest of
 # the frame: the segment holding the rest may find it better
 FRAGMENT_SHARE = 0.5
-JOIN_MIN_SHARE = 0.6  # ... or the share of each joined fragment it claims (and the rest is matched again)
 
 
 def _share_claimed(pixels: np.ndarray, claimed: np.ndarray) -> float:
@@ -887,10 +887,7 @@ class _FrameMatcher:
         segment = work.segment
         best, cands, ms = self._match_segment(segment)
         if best is not None:
-            if not work.deferred and self._seen_mostly_elsewhere(segment, best):
-                self.later.append(replace(work, deferred=True))
-                return []
-            return self._accept_rest(segment, best, ms, segment.pixels)
+            return self._accept_or_wait(work, best, ms)
         trimmed = self._trimmed(work)
         if trimmed is not None:
             return trimmed
@@ -918,12 +915,17 @@ class _FrameMatcher:
                         return rest
             recentred = self._match_recentred(segment)
             if recentred is not None:
-                if not work.deferred and self._seen_mostly_elsewhere(segment, recentred):
-                    self.later.append(replace(work, deferred=True))
-                    return []
-                return self._accept_rest(segment, recentred, ms, segment.pixels)
+                return self._accept_or_wait(work, recentred, ms)
         self.rejected.append((segment, cands, ms))
         return []
+
+    def _accept_or_wait(self, work: _Work, found: Candidate, ms: dict) -> list[_Work]:
+        """Accept the part found on the work's segment (the work of what it leaves), or, the first
+        time its segment holds too little of it, put the work off until the queue is empty."""
+        if not work.deferred and self._seen_mostly_elsewhere(work.segment, found):
+            self.later.append(replace(work, deferred=True))
+            return []
+        return self._accept_rest(work.segment, found, ms, work.segment.pixels)
 
     def _seen_mostly_elsewhere(self, segment: SceneSegment, found: Candidate) -> bool:
         """Is less than FRAGMENT_SHARE of what the camera sees of the part found in its segment?
