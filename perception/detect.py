@@ -1088,7 +1088,7 @@ class _FrameMatcher:
             if key in self.joined or self.derived >= MAX_DERIVED_PIECES:
                 continue
             self.joined.add(key)
-            union = np.union1d(segment.pixels, other.pixels)
+            union = self._unclaimed_union(segment, other)
             saved = self.labels.ravel()[union].copy()
             built = self._build([union], union)
             if not built:
@@ -1104,6 +1104,14 @@ class _FrameMatcher:
                 return self._accept_rest(built[0], best, ms, union)
             self.labels.ravel()[union] = saved  # not one part: the two stay what they were
         return None
+
+    def _unclaimed_union(self, a: SceneSegment, b: SceneSegment) -> np.ndarray:
+        """The pixels of two fragments that no part found claims. A fragment's foreground may
+        hold the edge of a part found beside it: in stereo clutter 140 pixels of a blank put a
+        bracket's two joined fragments 1.3 x beyond the largest model, and the union was never
+        matched."""
+        union = np.union1d(a.pixels, b.pixels)
+        return union[~self.claimed.ravel()[union]]
 
     def _carve_by_best(self, segment: SceneSegment, cands: list[Candidate]) -> list[_Work] | None:
         """A rejected segment whose best pose explains most of it, but not all: a touching part's

@@ -238,3 +238,15 @@ def test_a_part_found_on_a_fragment_of_it_waits_for_the_segment_with_the_rest(ho
     assert "accepted_wrong" in unguarded.values(), "precondition: a part accepted wrong on a fragment of it"
     assert set(outcomes.values()) == {"success"}, outcomes
     assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+
+
+def test_fragments_are_joined_without_the_edge_of_a_part_found_beside_them(holder):
+    """Stereo clutter, seed 1, scene 26: a bracket on its side comes apart into two fragments, one
+    left over beside a blank, the other cut from a distractor. Their union held 140 pixels of the
+    blank found beside them, which put its footprint beyond the largest model, and it was never
+    matched (the precondition: the union with those pixels). Joined without them, it is found."""
+    scene = pb.make_scene(26, "clutter", holder, "stereo", 1)
+    missed, outcomes, _ = _found_where_the_normal_path_missed(
+        holder, scene, 1, (D._FrameMatcher, "_unclaimed_union", lambda self, a, b: np.union1d(a.pixels, b.pixels)))
+    assert missed, "precondition: the fragments' union with the blank's edge is too large to match"
+    assert all(outcomes[k] == "success" for k in missed), outcomes
