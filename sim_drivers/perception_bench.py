@@ -348,6 +348,20 @@ def _baseline_targets(m: PartModel):
     return cached
 
 
+def _point_to_plane_rmse(source, target, icp) -> float:
+    """RMS of the point-to-plane residuals of ICP's inlier correspondences. open3d's inlier_rmse
+    is point to point, to the nearest of the model's samples: 0.53 mm at the true pose of a blank
+    under 0.05 mm of noise, above every recipe's max_rmse (0.5 mm), which rejected the baseline's
+    right poses along with its wrong ones."""
+    pairs = np.asarray(icp.correspondence_set)
+    if len(pairs) == 0:
+        return float("inf")
+    p = transform_points(np.asarray(icp.transformation), np.asarray(source.points)[pairs[:, 0]])
+    q = np.asarray(target.points)[pairs[:, 1]]
+    n = np.asarray(target.normals)[pairs[:, 1]]
+    return float(np.sqrt(np.mean(np.einsum("ij,ij->i", p - q, n) ** 2)))
+
+
 def baseline_detect(
     points_camera: np.ndarray, models: Sequence[PartModel], seed: int = 0
 ) -> tuple[list[BaselineDetection], dict[str, float]]:
@@ -356,7 +370,8 @@ def baseline_detect(
     v = the recipe's coarse voxel: normals at 2v, FPFH at 5v / 100 nn, RANSAC distance 1.5v,
     3-point samples, edge-length 0.9 and distance 1.5v checkers, (100000, 0.999); then point-to-
     plane ICP against the model's fine samples with exact CAD normals at 0.4v... clamped to at
-    least the 1 mm voxel, 50 iterations. Accept: fitness >= min_fitness, inlier rmse <= max_rmse.
+    least the 1 mm voxel, 50 iterations. Accept: fitness >= min_fitness, inlier rmse <= max_rmse,
+    the rmse of the residuals ICP minimises (_point_to_plane_rmse).
     """
     ms: dict[str, float] = {}
     t = time.perf_counter()
@@ -408,10 +423,10 @@ def baseline_detect(
                 reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=50),
             )
             t = _timed(ms, "icp", t)
-            ok = icp.fitness >= m.spec.min_fitness and 0 < icp.inlier_rmse <= m.spec.max_rmse_mm
+            rmse = _point_to_plane_rmse(src_full, fine_tgt, icp)
+            ok = icp.fitness >= m.spec.min_fitness and 0 < rmse <= m.spec.max_rmse_mm
             if ok and (best is None or icp.fitness > best.fitness):
-                best = BaselineDetection(m.name, invert(np.asarray(icp.transformation)), float(icp.fitness),
-                                         float(icp.inlier_rmse))
+                best = BaselineDetection(m.name, invert(np.asarray(icp.transformation)), float(icp.fitness), rmse)
         if best is not None:
             out.append(best)
     return out, ms

@@ -180,3 +180,25 @@ def test_the_truth_check_tells_a_part_whose_twin_verifies_as_well(model_cache):
     assert pb._truth_check(scene, pb.score_scene(scene, [], holder), holder, pb.DETECT_PARAMS) == (0, 1)
     seen = pb.make_scene(2, "single", holder, "tof", 0)  # here the chamfer is seen: the truth is told apart
     assert pb._truth_check(seen, pb.score_scene(seen, [], holder), holder, pb.DETECT_PARAMS) == (0, 0)
+
+
+def test_the_baseline_judges_a_pose_by_the_residuals_its_icp_minimises(holder):
+    """ICP from the true pose of a blank (structured light, 0.05 mm of noise): open3d's inlier_rmse,
+    point to point to the nearest of the model's samples, is above the recipe's max_rmse, so a
+    baseline gated on it rejected its right poses too. The point-to-plane rmse is the noise."""
+    import open3d as o3d
+
+    from perception.geometry import invert, transform_points
+
+    scene = pb.make_scene(0, "single", holder, "structured_light", 0)
+    (part,) = scene.parts
+    model = holder.by_name[part.name]
+    points = transform_points(pb.T_BASE_CAMERA, scene.points_camera)
+    points = points[points[:, 2] > 1.5]  # above the belt (z = 0)
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    _, _, target = pb._baseline_targets(model)
+    reg = o3d.pipelines.registration
+    icp = reg.registration_icp(source, target, 1.2, invert(part.T_base_object),
+                               reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=50))
+    assert icp.inlier_rmse > model.spec.max_rmse_mm, "precondition: point to point, the samples' spacing shows"
+    assert pb._point_to_plane_rmse(source, target, icp) < 0.1
