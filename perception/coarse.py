@@ -135,8 +135,11 @@ def _rot_z(theta: np.ndarray) -> np.ndarray:
 def _f1(P: np.ndarray, M: np.ndarray, scene: _HeightRaster, template: _HeightRaster,
         thetas: np.ndarray, cP: np.ndarray, cM: np.ndarray, gate_z: float) -> np.ndarray:
     """F1 of segment-on-template and template-on-segment for the placements at each yaw."""
-    a = template.hit_share(P, -thetas, cP, cM, gate_z)
-    b = scene.hit_share(M, thetas, cM, cP, gate_z)
+    return _harmonic_mean(template.hit_share(P, -thetas, cP, cM, gate_z), scene.hit_share(M, thetas, cM, cP, gate_z))
+
+
+def _harmonic_mean(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """F1 of the two hit shares (segment on template, template on segment)."""
     return 2 * a * b / np.maximum(a + b, 1e-9)
 
 
@@ -150,8 +153,7 @@ def _f1_shifted(P, M, scene, template, theta, cP, cM, gate_z, shifts):
     back = _rot_z(np.array([-theta]))[0][:2, :2]
     # the segment turned onto the template: p -> R(-theta) (p - cP - d) + cM
     a = template.hit_share(P, -thetas, cP, cM - shifts @ back.T, gate_z)
-    b = scene.hit_share(M, thetas, cM, cP + shifts, gate_z)
-    return 2 * a * b / np.maximum(a + b, 1e-9)
+    return _harmonic_mean(a, scene.hit_share(M, thetas, cM, cP + shifts, gate_z))
 
 
 def _recentred(P, M, scene, template, theta, cP, cM, gate_z, yaw_offsets, cell):

@@ -10,11 +10,13 @@ import argparse
 import json
 
 import numpy as np
+import open3d as o3d
 import pytest
 from perception_scenes import BLANK, BRACKET, REPO
 
 from cell.config_loader import load_recipe
 from cell.vision import model_spec
+from perception.geometry import invert, transform_points
 from sim_drivers import perception_bench as pb
 
 STATS3 = {"median", "p95", "max"}
@@ -186,10 +188,6 @@ def test_the_baseline_judges_a_pose_by_the_residuals_its_icp_minimises(holder):
     """ICP from the true pose of a blank (structured light, 0.05 mm of noise): open3d's inlier_rmse,
     point to point to the nearest of the model's samples, is above the recipe's max_rmse, so a
     baseline gated on it rejected its right poses too. The point-to-plane rmse is the noise."""
-    import open3d as o3d
-
-    from perception.geometry import invert, transform_points
-
     scene = pb.make_scene(0, "single", holder, "structured_light", 0)
     (part,) = scene.parts
     model = holder.by_name[part.name]

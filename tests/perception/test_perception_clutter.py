@@ -228,12 +228,11 @@ def test_a_part_found_on_a_fragment_of_it_waits_for_the_segment_with_the_rest(ho
     half of what is seen of it, the part waits for the rest of the frame, and is found from the
     segment holding the rest."""
     scene = pb.make_scene(22, "clutter", holder, "stereo", 1)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(D._FrameMatcher, "_accept", _claim_less_what_is_in_front)
-        mp.setattr(D._FrameMatcher, "_seen_mostly_elsewhere", lambda self, segment, found: False)
-        _, _, unguarded = bench_outcomes(scene, holder, 1)
-        mp.undo()
-        mp.setattr(D._FrameMatcher, "_accept", _claim_less_what_is_in_front)
+    with pytest.MonkeyPatch.context() as stand_in:
+        stand_in.setattr(D._FrameMatcher, "_accept", _claim_less_what_is_in_front)
+        with pytest.MonkeyPatch.context() as no_wait:
+            no_wait.setattr(D._FrameMatcher, "_seen_mostly_elsewhere", lambda self, segment, found: False)
+            _, _, unguarded = bench_outcomes(scene, holder, 1)
         _, scored, outcomes = bench_outcomes(scene, holder, 1)
     assert "accepted_wrong" in unguarded.values(), "precondition: a part accepted wrong on a fragment of it"
     assert set(outcomes.values()) == {"success"}, outcomes

@@ -268,12 +268,11 @@ def test_a_fit_carved_out_on_a_distractor_must_explain_its_piece(holder):
     no bracket is accepted there and every part is found. (The segment is now trimmed of a part
     found since before it gets that far, so the trim is left out to reach the carve.)"""
     scene = pb.make_scene(38, "clutter", holder, "tof", 0)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(D._FrameMatcher, "_trimmed", lambda self, work: None)
-        mp.setattr(D, "_explains_its_piece", lambda found: True)
-        _, unguarded, _ = bench_outcomes(scene, holder)
-        mp.undo()
-        mp.setattr(D._FrameMatcher, "_trimmed", lambda self, work: None)
+    with pytest.MonkeyPatch.context() as untrimmed:
+        untrimmed.setattr(D._FrameMatcher, "_trimmed", lambda self, work: None)
+        with pytest.MonkeyPatch.context() as unguarded_mp:
+            unguarded_mp.setattr(D, "_explains_its_piece", lambda found: True)
+            _, unguarded, _ = bench_outcomes(scene, holder)
         result, guarded, outcomes = bench_outcomes(scene, holder)
     assert unguarded["false_positives"] >= 1, "precondition: a phantom bracket without the guard"
     assert guarded["false_positives"] == 0 and guarded["distractors_accepted"] == 0
@@ -299,12 +298,11 @@ def test_a_part_already_found_is_not_carved_out_again(holder):
         finally:
             D._found_already = found_already
 
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(D._FrameMatcher, "_trimmed", lambda self, work: None)
-        mp.setattr(D._FrameMatcher, "_carve_by_smeared", carve_unchecked)
-        _, unguarded, _ = bench_outcomes(scene, holder, seed=2)
-        mp.undo()
-        mp.setattr(D._FrameMatcher, "_trimmed", lambda self, work: None)
+    with pytest.MonkeyPatch.context() as untrimmed:
+        untrimmed.setattr(D._FrameMatcher, "_trimmed", lambda self, work: None)
+        with pytest.MonkeyPatch.context() as unchecked:
+            unchecked.setattr(D._FrameMatcher, "_carve_by_smeared", carve_unchecked)
+            _, unguarded, _ = bench_outcomes(scene, holder, seed=2)
         _, guarded, outcomes = bench_outcomes(scene, holder, seed=2)
     assert unguarded["false_positives"] >= 1, "precondition: a part found twice without the check"
     assert guarded["false_positives"] == 0 and guarded["distractors_accepted"] == 0
