@@ -60,6 +60,11 @@ ITERATIONS = 10
 SCREEN_ITERATIONS, SCREEN_GAP = 3, 0.3
 STEP_PX = 0.1  # the blur width's numerical derivative step
 CONVERGED = np.array([0.02, 0.02, 0.02, 0.02])  # mm, mm, deg, px: a step this small ends the fit
+# A step that raised the cost is tried again with at least this damping (about half the step).
+# Levenberg's tenfold alone starts from the ~1e-6 a converging fit has decayed to, and shortens
+# the step by under a percent: time-of-flight brackets rendered the same failing step four times
+# at the end of most polishes, 13 of their 73 ms (14 polishes, seed 0), for poses 0.002 mm apart.
+RETRY_DAMPING = 1.0
 # The step's direction needs far fewer pixels than the cost: the pose's derivatives are taken on
 # every second pixel of every second row (a quarter), the cost on all of them.
 JACOBIAN_STRIDE = 2
@@ -288,8 +293,10 @@ def fit(
         H = J.T @ (J * w[:, None])
         g = -J.T @ (w * r)
         improved = False
-        for _ in range(4):
+        for attempt in range(4):
             delta = np.linalg.solve(H + damping * np.diag(np.diag(H) + 1e-9), g)
+            if attempt and np.all(np.abs(delta) < CONVERGED):
+                break  # a step shortened below one that counts: the fit sits at its minimum
             q = p + delta
             q[3] = np.clip(q[3], lo, hi)
             sharp_q = scene.unblurred(model, scene.moved(T0, centre, q))
@@ -300,7 +307,7 @@ def fit(
                 p, sharp, predicted, r, cost, improved = q, sharp_q, predicted_q, r_q, cost_q, True
                 damping = max(damping / 10.0, 1e-6)
                 break
-            damping *= 10.0
+            damping = max(damping * 10.0, RETRY_DAMPING)
         if not improved or np.all(np.abs(delta) < CONVERGED):
             break
     T = scene.moved(T0, centre, p)

@@ -419,3 +419,31 @@ def test_a_polish_that_moves_the_part_far_rejects_it(holder, monkeypatch):
                       expected_plane=pb.BELT)
     assert result.detections == []
     assert any(r.reason.startswith("outline and smeared heights disagree") for r in result.rejections)
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_a_step_that_failed_is_not_rendered_again_unchanged(holder, monkeypatch, seed):
+    """A polish near its minimum proposes a step that raises the cost. Levenberg's tenfold damping
+    from the ~1e-6 a converging fit has decayed to shortens that step by under a percent, so the
+    same pose was rendered up to four times (the precondition: without RETRY_DAMPING). With it, no
+    two renderings of a fit are of one pose, and the polished pose stays within 0.005 mm / deg."""
+    scene, frame, blocked = _lying_bracket(holder, seed)
+    model = holder.by_name[BRACKET]
+    rendered = []
+    real = smear._Scene.unblurred
+    monkeypatch.setattr(smear._Scene, "unblurred", lambda self, m, T: rendered.append(T.copy()) or real(self, m, T))
+
+    def polished():
+        rendered.clear()
+        f = smear.polish(model, scene.T_base_part, frame, blocked)
+        # (a tenth of what the fit counts as a move: smear.CONVERGED)
+        repeats = sum(all(e < 0.002 for e in pose_error(a, b)) for a, b in zip(rendered[:-1], rendered[1:], strict=True))
+        return f, repeats
+
+    with monkeypatch.context() as m:
+        m.setattr(smear, "RETRY_DAMPING", 0.0)
+        before, repeats_before = polished()
+    assert repeats_before > 0, "precondition: a failed step rendered again unchanged"
+    after, repeats = polished()
+    assert repeats == 0
+    assert all(e < 0.005 for e in pose_error(after.T_base_part, before.T_base_part, model.symmetry_group))
