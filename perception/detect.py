@@ -11,7 +11,9 @@ second differences, the reach of mixed pixels from the smear at tall steps. Veri
 with it: the depth tolerance is at least 3 sigma of the noise, the rmse limit at least 2.5 sigma of
 a segment point, and mixed pixels within the edge band of a rendered step are not see-through.
 The RANSAC fallback runs only for models whose yaw search explains the segment at all
-(DetectParams.ransac_min_yaw_score), so a distractor is rejected in ~0.1-0.3 s, not 1-2 s.
+(DetectParams.ransac_min_yaw_score), and a segment no model's yaw search explains at all
+(DetectParams.min_footprint_f1) is rejected without refining anything (UNEXPLAINED): most
+distractors, and slivers of parts.
 """
 
 from __future__ import annotations
@@ -54,6 +56,14 @@ SAME_POSE_MM, SAME_POSE_DEG = 1.0, 1.0
 # clutter); a move beyond this is a disagreement, not a polish
 POLISH_AGREE_MM, POLISH_AGREE_DEG = 1.5, 1.5
 OVERSIZE_RATIO = 1.3  # a footprint beyond 1.3 x the largest model diameter cannot be one part
+UNEXPLAINED = "no model's top view explains the footprint"  # how that rejection's reason starts
+# A recentred placement is refined only where the model's top view explains the segment's
+# footprint this well: a segment holding 30 % of a part, all inside the model's footprint, scores
+# 0.46 (F1 = 2r / (1 + r)). The recentred starts that were accepted scored 0.49-0.94 (structured
+# light seed 2, stereo seed 1); distractors' 0.25-0.43 in most of their segments: on structured
+# light seed 2, 25 segments whose best recentred F1 was below 0.45 took 82 % of the recentring's
+# time, and none was accepted.
+RECENTRED_MIN_F1 = 0.45
 FLYING_PIXEL_TOL = 2.0  # a return's neighbours agree with it within this many belt-removal distances
 NOISY_SENSOR_MM, NOISY_SMOOTH_PX = 1.0, 5  # depth noise above which segments are classified smoothed
 # Below this depth noise the outline is sharper than a pixel (EdgeObservations.sharp): structured
@@ -537,7 +547,8 @@ def match_segment(
 
     A segment whose footprint is larger than every model is rejected before any matching (reason
     starts with "segment larger"): it is clutter, touching parts, or a belt the plane removal did
-    not catch, and matching it would only cost time.
+    not catch, and matching it would only cost time. So is one whose footprint no model's top view
+    explains (every yaw F1 below params.min_footprint_f1; reason starts with UNEXPLAINED).
     foreground_labels: (H, W) int image, segment index + 1 on every segment's foreground pixels
     (0 elsewhere); the other segments' pixels are where this one's outline cannot show.
     starts: coarse poses found elsewhere (perception.sweep's), refined and verified instead of the
@@ -573,6 +584,14 @@ def match_segment(
     }
     t = timer.add("coarse", t)
     best_f1 = max((h.score for hs in yaw.values() for h in hs), default=0.0)
+    if use_yaw and best_f1 < params.min_footprint_f1:
+        # no model's top view explains the footprint at all: a distractor, a sliver of a part.
+        # Measured on 12 cluttered frames of each sensor (seed 0): matching distractors' segments
+        # took 0.5 / 0.7 / 0.9 s a frame (structured light / stereo / time of flight), most of
+        # them below this, and no segment below it was accepted (the lowest accepted: 0.32). The
+        # one pose refined from below it known to verify was wrong: a 775-pixel end of a bracket
+        # (F1 0.05), 0.76 mm and 2.1 deg off (test_perception_clutter, stereo seed 1 scene 22)
+        return None, [], {**timer.ms, "unexplained_f1": best_f1}
 
     candidates: list[Candidate] = []
 
@@ -668,6 +687,9 @@ def _rejection(segment: SceneSegment, cands: list[Candidate], ms: dict) -> Rejec
     top = max(failed, key=lambda c: c.quality, default=None)
     if "oversize_mm" in ms:
         reason = f"segment larger than any model: {ms['oversize_mm']:.0f} mm footprint"
+    elif "unexplained_f1" in ms:
+        reason = (f"{UNEXPLAINED}: the best footprint F1 of any model in any stable pose is "
+                  f"{ms['unexplained_f1']:.2f}")
     else:
         reason = top.verdict.reason if top else "no pose hypothesis"
     return Rejection(
@@ -972,7 +994,7 @@ class _FrameMatcher:
         starts = [(m, h) for m in self.models
                   for h in coarse.yaw_hypotheses(segment.points, m, self.seg.plane, self.params.yaw_step_deg,
                                                  self.params.yaw_hypotheses, recentre=True)
-                  if h.source == coarse.RECENTRED and h.score >= self.params.ransac_min_yaw_score]
+                  if h.source == coarse.RECENTRED and h.score >= RECENTRED_MIN_F1]
         self.timings["coarse"] += (time.perf_counter() - t) * 1e3
         if not starts:
             return None

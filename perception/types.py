@@ -93,6 +93,9 @@ class DetectParams:
     # below it the model explains the segment's footprint so badly (a distractor, a fragment)
     # that RANSAC has never turned it into a verified pose, and the fallback costs ~0.3-1.5 s
     ransac_min_yaw_score: float = 0.25
+    # a segment on which no model's yaw search reaches this F1 is rejected before any pose is
+    # refined on it (detect.UNEXPLAINED); 0 matches every segment
+    min_footprint_f1: float = 0.25
     # "auto": RANSAC only when no yaw hypothesis verifies; "all": both always; "ransac": RANSAC only
     coarse_strategy: Literal["auto", "all", "ransac"] = "auto"
     screen_ratio: float = 0.8  # skip models whose top-view score is below this share of the best

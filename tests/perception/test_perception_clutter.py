@@ -6,6 +6,7 @@ test first checks that its scene really shows the situation it is about, so it c
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -226,10 +227,12 @@ def test_a_part_found_on_a_fragment_of_it_waits_for_the_segment_with_the_rest(ho
     5651 other pixels where the camera sees the bracket; accepted on the piece it is 0.76 mm and
     2.1 deg off (the precondition, with the wait left out). Found on a segment holding less than
     half of what is seen of it, the part waits for the rest of the frame, and is found from the
-    segment holding the rest."""
+    segment holding the rest. (The piece's footprint F1 is 0.05: the screen of segments no model
+    explains rejects it too, so it is left out here, to reach the wait.)"""
     scene = pb.make_scene(22, "clutter", holder, "stereo", 1)
     with pytest.MonkeyPatch.context() as stand_in:
         stand_in.setattr(D._FrameMatcher, "_accept", _claim_less_what_is_in_front)
+        stand_in.setattr(pb, "DETECT_PARAMS", replace(pb.DETECT_PARAMS, min_footprint_f1=0.0))
         with pytest.MonkeyPatch.context() as no_wait:
             no_wait.setattr(D._FrameMatcher, "_seen_mostly_elsewhere", lambda self, segment, found: False)
             _, _, unguarded = bench_outcomes(scene, holder, 1)
@@ -249,3 +252,84 @@ def test_fragments_are_joined_without_the_edge_of_a_part_found_beside_them(holde
         holder, scene, 1, (D._FrameMatcher, "_unclaimed_union", lambda self, a, b: np.union1d(a.pixels, b.pixels)))
     assert missed, "precondition: the fragments' union with the blank's edge is too large to match"
     assert all(outcomes[k] == "success" for k in missed), outcomes
+
+
+def test_a_segment_no_models_top_view_explains_is_rejected_without_refining_a_pose(holder, monkeypatch):
+    """Structured-light clutter, seed 0, scene 2: two distractors, each a segment of its own, whose
+    footprints no model's top view explains (best yaw F1 0.05 and 0.09). They are rejected with
+    that reason before any pose is refined on them; matched without the screen (the
+    precondition), placements are refined on them and none verifies. Every part is still found."""
+    scene = pb.make_scene(2, "clutter", holder, "structured_light", 0)
+    largest = max(m.diameter for m in holder.models)
+    seg = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS,
+                        pb.BELT, OVERSIZE_RATIO * largest)
+    ids = scene.object_ids.ravel()
+    distractors = [s for s in seg.segments if np.mean(ids[s.pixels] >= 1000) > 0.95]
+    assert len(distractors) == 2, "precondition: two segments that are distractors"
+    refined = []
+    real_refine = D.fine.refine
+    monkeypatch.setattr(D.fine, "refine", lambda *a, **k: refined.append(1) or real_refine(*a, **k))
+
+    def matched(segment, params):
+        refined.clear()
+        best, cands, ms = D.match_segment(segment, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, params,
+                                          seg.plane, seg.noise)
+        return best, cands, ms, len(refined)
+
+    unscreened = replace(pb.DETECT_PARAMS, min_footprint_f1=0.0)
+    for segment in distractors:
+        best, cands, ms, refinements = matched(segment, unscreened)
+        assert best is None and refinements > 0, "precondition: without the screen, poses are refined"
+        best, cands, ms, refinements = matched(segment, pb.DETECT_PARAMS)
+        assert best is None and cands == [] and refinements == 0
+        assert D._rejection(segment, cands, ms).reason.startswith(D.UNEXPLAINED)
+    monkeypatch.undo()
+    _, scored, outcomes = bench_outcomes(scene, holder, 0)
+    assert set(outcomes.values()) == {"success"}, outcomes
+    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+
+
+def test_placements_recentred_onto_a_distractor_that_explain_little_of_it_are_not_refined(holder, monkeypatch):
+    """Structured-light clutter, seed 2, scene 0: two distractors' segments are rejected, and the
+    yaw search's placements, moved to their best footprint overlap, explain them at F1 0.29 and
+    0.39. Refined from there (the precondition: recentred starts from an F1 of 0.25 on, as RANSAC's
+    are) they cost 0.7 s and verify nothing; below RECENTRED_MIN_F1 they are not refined, and every
+    part is still found."""
+    scene = pb.make_scene(0, "clutter", holder, "structured_light", 2)
+    ids = scene.object_ids.ravel()
+    on_distractors = []
+    real = D._FrameMatcher._match_segment
+
+    def spy(self, segment, starts=None):
+        if starts is not None and all(h.source == D.coarse.RECENTRED for _, h in starts):
+            on_distractors.append(np.mean(ids[segment.pixels] >= 1000) > 0.95)
+        return real(self, segment, starts)
+
+    monkeypatch.setattr(D._FrameMatcher, "_match_segment", spy)
+    with monkeypatch.context() as m:
+        m.setattr(D, "RECENTRED_MIN_F1", pb.DETECT_PARAMS.ransac_min_yaw_score)
+        bench_outcomes(scene, holder, 2)
+    assert any(on_distractors), "precondition: recentred placements refined on a distractor's segment"
+    on_distractors.clear()
+    _, scored, outcomes = bench_outcomes(scene, holder, 2)
+    assert not any(on_distractors)
+    assert set(outcomes.values()) == {"success"}, outcomes
+    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+
+
+def test_a_sliver_no_model_explains_is_not_matched_into_a_wrong_pose(holder):
+    """The scene of the wait's test (stereo seed 1, scene 22, with its claim stand-in and without
+    the wait): a 775-pixel end of a bracket whose footprint no model explains (F1 0.05). Matched
+    all the same (the precondition), the yaw search's placements refine into a wrong pose that
+    verifies, 0.76 mm and 2.1 deg off; rejected as unexplained, every part is found."""
+    scene = pb.make_scene(22, "clutter", holder, "stereo", 1)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(D._FrameMatcher, "_accept", _claim_less_what_is_in_front)
+        mp.setattr(D._FrameMatcher, "_seen_mostly_elsewhere", lambda self, segment, found: False)
+        with pytest.MonkeyPatch.context() as unscreened:
+            unscreened.setattr(pb, "DETECT_PARAMS", replace(pb.DETECT_PARAMS, min_footprint_f1=0.0))
+            _, _, matched = bench_outcomes(scene, holder, 1)
+        _, scored, outcomes = bench_outcomes(scene, holder, 1)
+    assert "accepted_wrong" in matched.values(), "precondition: the sliver matched into a wrong pose"
+    assert set(outcomes.values()) == {"success"}, outcomes
+    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
