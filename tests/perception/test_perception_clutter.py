@@ -293,8 +293,8 @@ def test_placements_recentred_onto_a_distractor_that_explain_little_of_it_are_no
     """Structured-light clutter, seed 2, scene 0: two distractors' segments are rejected, and the
     yaw search's placements, moved to their best footprint overlap, explain them at F1 0.29 and
     0.39. Refined from there (the precondition: recentred starts from an F1 of 0.25 on, as RANSAC's
-    are) they cost 0.7 s and verify nothing; below RECENTRED_MIN_F1 they are not refined, and every
-    part is still found."""
+    are) they verify nothing; below RECENTRED_MIN_F1 they are not refined, and every part is still
+    found."""
     scene = pb.make_scene(0, "clutter", holder, "structured_light", 2)
     ids = scene.object_ids.ravel()
     on_distractors = []
