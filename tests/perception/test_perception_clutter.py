@@ -220,6 +220,21 @@ def _claim_less_what_is_in_front(self, segment, best, ms):
     self.accepted.append((segment, best, ms))
 
 
+def _sliver_scene_outcomes(holder, wait: bool, screen: bool):
+    """Stereo clutter, seed 1, scene 22, with _claim_less_what_is_in_front as the claim: the score
+    and the outcomes, with the wait for a fragment's part and the screen of segments no model
+    explains each kept or left out."""
+    scene = pb.make_scene(22, "clutter", holder, "stereo", 1)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(D._FrameMatcher, "_accept", _claim_less_what_is_in_front)
+        if not wait:
+            mp.setattr(D._FrameMatcher, "_seen_mostly_elsewhere", lambda self, segment, found: False)
+        if not screen:
+            mp.setattr(pb, "DETECT_PARAMS", replace(pb.DETECT_PARAMS, min_footprint_f1=0.0))
+        _, scored, outcomes = bench_outcomes(scene, holder, 1)
+    return scored, outcomes
+
+
 def test_a_part_found_on_a_fragment_of_it_waits_for_the_segment_with_the_rest(holder):
     """Stereo clutter, seed 1, scene 22: bracket 4's end is seen over bracket 7 and falls into its
     segment. With a claim that leaves out what is seen in front of the claiming part (a stand-in),
@@ -229,14 +244,8 @@ def test_a_part_found_on_a_fragment_of_it_waits_for_the_segment_with_the_rest(ho
     half of what is seen of it, the part waits for the rest of the frame, and is found from the
     segment holding the rest. (The piece's footprint F1 is 0.05: the screen of segments no model
     explains rejects it too, so it is left out here, to reach the wait.)"""
-    scene = pb.make_scene(22, "clutter", holder, "stereo", 1)
-    with pytest.MonkeyPatch.context() as stand_in:
-        stand_in.setattr(D._FrameMatcher, "_accept", _claim_less_what_is_in_front)
-        stand_in.setattr(pb, "DETECT_PARAMS", replace(pb.DETECT_PARAMS, min_footprint_f1=0.0))
-        with pytest.MonkeyPatch.context() as no_wait:
-            no_wait.setattr(D._FrameMatcher, "_seen_mostly_elsewhere", lambda self, segment, found: False)
-            _, _, unguarded = bench_outcomes(scene, holder, 1)
-        _, scored, outcomes = bench_outcomes(scene, holder, 1)
+    _, unguarded = _sliver_scene_outcomes(holder, wait=False, screen=False)
+    scored, outcomes = _sliver_scene_outcomes(holder, wait=True, screen=False)
     assert "accepted_wrong" in unguarded.values(), "precondition: a part accepted wrong on a fragment of it"
     assert set(outcomes.values()) == {"success"}, outcomes
     assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
@@ -268,12 +277,13 @@ def test_a_segment_no_models_top_view_explains_is_rejected_without_refining_a_po
     assert len(distractors) == 2, "precondition: two segments that are distractors"
     refined = []
     real_refine = D.fine.refine
-    monkeypatch.setattr(D.fine, "refine", lambda *a, **k: refined.append(1) or real_refine(*a, **k))
 
     def matched(segment, params):
         refined.clear()
-        best, cands, ms = D.match_segment(segment, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, params,
-                                          seg.plane, seg.noise)
+        with monkeypatch.context() as m:
+            m.setattr(D.fine, "refine", lambda *a, **k: refined.append(1) or real_refine(*a, **k))
+            best, cands, ms = D.match_segment(segment, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models,
+                                              params, seg.plane, seg.noise)
         return best, cands, ms, len(refined)
 
     unscreened = replace(pb.DETECT_PARAMS, min_footprint_f1=0.0)
@@ -283,7 +293,6 @@ def test_a_segment_no_models_top_view_explains_is_rejected_without_refining_a_po
         best, cands, ms, refinements = matched(segment, pb.DETECT_PARAMS)
         assert best is None and cands == [] and refinements == 0
         assert D._rejection(segment, cands, ms).reason.startswith(D.UNEXPLAINED)
-    monkeypatch.undo()
     _, scored, outcomes = bench_outcomes(scene, holder, 0)
     assert set(outcomes.values()) == {"success"}, outcomes
     assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
@@ -322,14 +331,8 @@ def test_a_sliver_no_model_explains_is_not_matched_into_a_wrong_pose(holder):
     the wait): a 775-pixel end of a bracket whose footprint no model explains (F1 0.05). Matched
     all the same (the precondition), the yaw search's placements refine into a wrong pose that
     verifies, 0.76 mm and 2.1 deg off; rejected as unexplained, every part is found."""
-    scene = pb.make_scene(22, "clutter", holder, "stereo", 1)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(D._FrameMatcher, "_accept", _claim_less_what_is_in_front)
-        mp.setattr(D._FrameMatcher, "_seen_mostly_elsewhere", lambda self, segment, found: False)
-        with pytest.MonkeyPatch.context() as unscreened:
-            unscreened.setattr(pb, "DETECT_PARAMS", replace(pb.DETECT_PARAMS, min_footprint_f1=0.0))
-            _, _, matched = bench_outcomes(scene, holder, 1)
-        _, scored, outcomes = bench_outcomes(scene, holder, 1)
+    _, matched = _sliver_scene_outcomes(holder, wait=False, screen=False)
+    scored, outcomes = _sliver_scene_outcomes(holder, wait=False, screen=True)
     assert "accepted_wrong" in matched.values(), "precondition: the sliver matched into a wrong pose"
     assert set(outcomes.values()) == {"success"}, outcomes
     assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
