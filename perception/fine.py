@@ -23,8 +23,9 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 from scipy.special import ndtr
 
+from perception import closest
 from perception.geometry import invert, se3_exp, transform_points
-from perception.models import mesh_scene, nearest_rest_facet, rest_contacts
+from perception.models import closest_grid, mesh_scene, nearest_rest_facet, rest_contacts
 from perception.types import EdgeObservations, PartModel, Plane
 
 # A silhouette edge: one adjacent face looks towards the camera, the other is turned away or so
@@ -295,7 +296,9 @@ def refine(
     the rest facet nearest to the belt's orientation are held on it, each with 1-sigma
     rest_sigma_mm (see _rest_prior).
     """
-    scene = mesh_scene(model)
+    grid = closest_grid(model)
+    if max(gates_mm, default=0.0) > grid.reach_mm:
+        raise ValueError(f"a correspondence gate of {max(gates_mm)} mm is beyond the closest-point grid's {grid.reach_mm} mm")
     T_part_base = invert(T_base_part)
     p_src = np.ascontiguousarray(surface_points_base, dtype=np.float64)
     it_total = 0
@@ -328,14 +331,12 @@ def refine(
             Htot = np.zeros((6, 6))
             gtot = np.zeros(6)
             H_sigma = np.zeros((6, 6))  # as Htot, with the midpoint model's contour weights
-            # surface: exact closest point on the mesh and its face normal
+            # surface: exact closest point on the mesh and its face normal (d inf beyond the
+            # grid's reach, which is wider than any gate)
             q = transform_points(T_part_base, p_gate)
-            ans = scene.compute_closest_points(o3d.core.Tensor(q.astype(np.float32)))
-            c = ans["points"].numpy().astype(np.float64)
-            n = ans["primitive_normals"].numpy().astype(np.float64)
-            d = np.linalg.norm(q - c, axis=1)
-            facing = np.einsum("ij,ij->i", n, cam[None] - c) > 0.0  # a camera never sees a back face
-            ok = (d < gate) & facing
+            c, n, d = closest.closest_points(grid, q)
+            ok = d < gate
+            ok[ok] = np.einsum("ij,ij->i", n[ok], cam[None] - c[ok]) > 0.0  # a camera never sees a back face
             s_in = int(ok.sum())
             if s_in >= 6:
                 r = np.einsum("ij,ij->i", n[ok], q[ok] - c[ok])

@@ -2,8 +2,9 @@
 
 A PartModel holds surface samples with exact CAD normals (fine and coarse), FPFH of the coarse
 samples, samples along the sharp convex edges (where silhouettes come from), the symmetry group,
-the stable resting poses with a top-view template each, and an open3d raycasting scene of the mesh
-for exact closest-point queries and for rendering the model in verification.
+the stable resting poses with a top-view template each, a grid of candidate faces for the fine
+fit's exact closest-point queries (perception.closest), and an open3d raycasting scene of the mesh
+for rendering the model in verification and for distances at any range.
 """
 
 from __future__ import annotations
@@ -21,13 +22,14 @@ import open3d as o3d
 import trimesh
 from scipy.spatial import ConvexHull, QhullError
 
+from perception import closest
 from perception.geometry import one_per_voxel, pose_error, symmetry_group
 from perception.types import ModelSpec, PartModel
 
 log = logging.getLogger(__name__)
 
 # Bump when the cached content or its computation changes, so old caches are not reused.
-CACHE_VERSION = 4
+CACHE_VERSION = 5
 EDGE_ANGLE_DEG = 30.0  # dihedral angle above which a convex edge can show as a silhouette
 EDGE_SPACING_MM = 0.25
 MIN_STABLE_PROBABILITY = 0.05
@@ -79,6 +81,14 @@ def mesh_scene(model: PartModel) -> o3d.t.geometry.RaycastingScene:
     return scene
 
 
+CLOSEST_PREFIX = "closest_"  # the closest-point grid's arrays in the model cache
+
+
+def closest_grid(model: PartModel) -> closest.ClosestPointGrid:
+    """The model's closest-point grid (perception.closest), from its cached arrays."""
+    return model.runtime["closest"]
+
+
 def rest_facet_normals(model: PartModel) -> np.ndarray:
     """Outward unit normals (part frame) of the convex hull's faces: what the part can lie on.
 
@@ -127,6 +137,7 @@ def _spec_key(spec: ModelSpec, mesh_bytes: bytes) -> str:
         "symmetry": [[list(map(float, a)), int(n)] for a, n in spec.symmetry],
         "edge_angle": EDGE_ANGLE_DEG,
         "edge_spacing": EDGE_SPACING_MM,
+        "closest_grid": [closest.GRID_REACH_MM, closest.GRID_VOXEL_MM],
     }
     h = hashlib.sha256(mesh_bytes)
     h.update(json.dumps(params, sort_keys=True).encode())
@@ -271,6 +282,8 @@ def _build(spec: ModelSpec, mesh: trimesh.Trimesh) -> dict[str, np.ndarray]:
         "template_sizes": np.array([len(t) for t in templates], dtype=np.int64),
         "templates": np.concatenate(templates) if templates else np.zeros((0, 3)),
     }
+    grid = closest.build(arrays["vertices"], arrays["triangles"], closest.GRID_REACH_MM, closest.GRID_VOXEL_MM)
+    arrays.update(grid.arrays(CLOSEST_PREFIX))
     return arrays
 
 
@@ -301,6 +314,9 @@ def _assemble(spec: ModelSpec, arrays: dict[str, np.ndarray], key: str, source: 
         mesh_hash=key,
         source=source,
     )
+    model.runtime["closest"] = closest.ClosestPointGrid.from_arrays(arrays, CLOSEST_PREFIX)
+    # the first query compiles (or loads from numba's cache) the query loop: here, not in a frame
+    closest.closest_points(closest_grid(model), np.zeros((1, 3)))
     mesh_scene(model)
     near_symmetries(model)  # part of the model's preparation, not of matching
     return model

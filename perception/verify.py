@@ -28,9 +28,10 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from perception import closest
 from perception.fine import outline_sides, silhouette_edges
 from perception.geometry import invert, plane_depth, plane_in_camera, project, transform_points
-from perception.models import hull_points, mesh_scene, nearest_rest_facet
+from perception.models import closest_grid, hull_points, mesh_scene, nearest_rest_facet
 from perception.preprocess import grown
 from perception.types import Camera, EdgeObservations, ModelSpec, PartModel, Plane
 
@@ -350,8 +351,12 @@ def segment_fit(
     model: PartModel, T_base_part: np.ndarray, segment_points_base: np.ndarray, tolerance_mm: float
 ) -> dict[str, float]:
     """How much of the segment the model explains (fitness) and how tightly (rmse, exact mesh)."""
-    q = transform_points(invert(T_base_part), segment_points_base).astype(np.float32)
-    d = mesh_scene(model).compute_distance(o3d.core.Tensor(q)).numpy().astype(np.float64)
+    q = transform_points(invert(T_base_part), segment_points_base)
+    grid = closest_grid(model)
+    if tolerance_mm <= grid.reach_mm:
+        d = closest.closest_points(grid, q)[2]  # (inf beyond the reach: outliers either way)
+    else:
+        d = mesh_scene(model).compute_distance(o3d.core.Tensor(q.astype(np.float32))).numpy().astype(np.float64)
     inl = d <= tolerance_mm
     return {
         "fitness": float(inl.mean()) if len(d) else 0.0,

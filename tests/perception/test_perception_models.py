@@ -11,8 +11,9 @@ import pytest
 import trimesh
 from perception_scenes import BLANK, BRACKET
 
+from perception import closest
 from perception.geometry import rotation_angle
-from perception.models import load_model, mesh_scene
+from perception.models import closest_grid, load_model, mesh_scene
 
 ARRAYS = ("points", "normals", "coarse_points", "coarse_fpfh", "edge_points", "vertices")
 
@@ -46,6 +47,14 @@ def test_changed_mesh_or_parameters_invalidate_the_cache(tmp_path):
     assert c.source == "built" and c.mesh_hash != b.mesh_hash
     assert load_model(spec, cache).source == "cache"
     assert len(list(cache.glob("*.npz"))) == 3
+
+
+def test_a_closest_point_grid_of_another_reach_is_not_read_from_the_cache(tmp_path, monkeypatch):
+    first = load_model(BRACKET, tmp_path)
+    monkeypatch.setattr(closest, "GRID_REACH_MM", closest.GRID_REACH_MM + 2.0)
+    wider = load_model(BRACKET, tmp_path)
+    assert wider.source == "built" and wider.mesh_hash != first.mesh_hash
+    assert closest_grid(wider).reach_mm == closest_grid(first).reach_mm + 2.0
 
 
 def test_unreadable_cache_is_rebuilt(tmp_path):
