@@ -49,6 +49,9 @@ QUICK_GATES = (4.0, 2.0)
 RANSAC_GATES = (8.0, 4.0, 2.0)  # RANSAC hypotheses start farther off than the yaw search's
 FINE_GATES = (2.0, 1.0)
 FAST_GATES = QUICK_GATES + FINE_GATES[-1:]
+# When match_segment tries RANSAC's hypotheses (its `ransac`): where no yaw hypothesis verifies,
+# not in this call (the caller's last resort), or only they
+RANSAC_FALLBACK, RANSAC_LATER, RANSAC_ONLY = "fallback", "later", "only"
 FINE_TRIES = 2  # accepted quick poses given the full refinement, best first
 SAME_POSE_MM, SAME_POSE_DEG = 1.0, 1.0
 # The fit through the smear (_FrameMatcher._polish_accepted) moved the normal path's poses of
@@ -542,6 +545,7 @@ def match_segment(
     noise: SensorNoise | None = None,
     foreground_labels: np.ndarray | None = None,
     starts: Sequence[tuple[PartModel, coarse.Hypothesis]] | None = None,
+    ransac: str = RANSAC_FALLBACK,
 ) -> tuple[Candidate | None, list[Candidate], dict[str, float]]:
     """Best verified candidate over all models (or None), every verified candidate, and timings.
 
@@ -553,6 +557,9 @@ def match_segment(
     (0 elsewhere); the other segments' pixels are where this one's outline cannot show.
     starts: coarse poses found elsewhere (perception.sweep's), refined and verified instead of the
     yaw search's and RANSAC's.
+    ransac (with coarse_strategy "auto"): RANSAC_FALLBACK tries RANSAC's hypotheses where no yaw
+    hypothesis verifies; RANSAC_LATER leaves them to a later call with RANSAC_ONLY, which tries
+    only them (the frame matcher's last resort for a segment nothing else resolves).
     """
     timer = _Timer()
     cam_pos = T_base_camera[:3, 3]
@@ -621,8 +628,9 @@ def match_segment(
                 return (told if told.verdict.accepted else None), [*candidates, *twins], timer.ms
         return None, candidates, timer.ms
 
+    ransac_only = ransac == RANSAC_ONLY and params.coarse_strategy == "auto"
     top = max(((h, m) for m in models for h in yaw[m.name][:1]), key=lambda hm: hm[0].score, default=None)
-    if top is not None:
+    if top is not None and not ransac_only:
         # fast path: the best top-view placement refined straight through to the finest gate and
         # verified once; most parts end here (saves a verification and a refinement restart)
         fast = refined(top[1], top[0].T_base_part, FAST_GATES, top[0].source)
@@ -649,12 +657,14 @@ def match_segment(
 
     # cheap screen: a model whose top view explains the segment much worse than the best is skipped
     screened = [m for m in models if yaw[m.name] and yaw[m.name][0].score >= params.screen_ratio * best_f1]
-    for m in screened:
+    for m in [] if ransac_only else screened:
         try_hypotheses(m, yaw[m.name], QUICK_GATES)
     if params.coarse_strategy != "auto" or not any(c.verdict.accepted for c in candidates):
         for m in models:
-            if m not in screened:
+            if m not in screened and not ransac_only:
                 try_hypotheses(m, yaw[m.name], QUICK_GATES)
+            if ransac == RANSAC_LATER and params.coarse_strategy == "auto":
+                continue  # RANSAC is the caller's last resort for this segment
             if use_yaw and (yaw[m.name][0].score if yaw[m.name] else 0.0) < params.ransac_min_yaw_score:
                 continue  # cheap rejection: the model does not explain the footprint at all
             feats = features_for(m)
@@ -808,6 +818,7 @@ class _Work:
     carved: bool = False  # a piece carved by a near miss's silhouette is not carved again
     claimed_px: int = 0  # of its pixels, those accepted parts claimed when it was made
     deferred: bool = False  # matched again after the rest of the frame: it held a fragment of its part
+    ransac_only: bool = False  # rejected otherwise: RANSAC's hypotheses, the last resort
 
 
 def _smear_frame(depth, camera, T_base_camera, seg: SceneSegmentation) -> smear.Frame | None:
@@ -853,6 +864,8 @@ class _FrameMatcher:
         self.joined: set[frozenset[int]] = set()
         self.accepted: list[tuple[SceneSegment, Candidate, dict]] = []
         self.rejected: list[tuple[SceneSegment, list[Candidate], dict]] = []
+        # segments rejected by everything but RANSAC, which runs on them once the queue is empty
+        self.ransac_later: list[_Work] = []
 
     def run(self) -> None:
         queue = [_Work(s) for s in self.seg.segments]
@@ -863,6 +876,8 @@ class _FrameMatcher:
             queue[0:0] = self._match(work)
             if not queue:
                 queue, self.later = self.later, []
+            if not queue:
+                queue, self.ransac_later = self._last_resorts(), []
         self.rejected = [r for r in self.rejected if not _found_already(r[0].pixels, self.claimed)]
         self._polish_accepted()
 
@@ -904,8 +919,31 @@ class _FrameMatcher:
             return replace(best, verdict=replace(best.verdict, accepted=False, reason=reason, scores=scores))
         return replace(best, T_base_part=f.T_base_part, verdict=replace(best.verdict, scores=scores))
 
+    def _last_resorts(self) -> list[_Work]:
+        """RANSAC's work on the segments rejected by everything else, but for those parts found
+        since claim TRIM_SHARE or more of (the pieces of them left over were matched on their own)."""
+        return [replace(w, ransac_only=True) for w in self.ransac_later
+                if self._claimed_px(w.segment.pixels) - w.claimed_px < TRIM_SHARE * len(w.segment.pixels)]
+
+    def _match_by_ransac(self, work: _Work) -> list[_Work]:
+        best, cands, ms = self._match_segment(work.segment, ransac=RANSAC_ONLY)
+        for segment, rejected_cands, _ in self.rejected:
+            if segment is work.segment:
+                rejected_cands.extend(cands)  # its rejection lists every candidate it had
+        if best is None:
+            return []
+        self.rejected = [r for r in self.rejected if r[0] is not work.segment]
+        return self._accept_or_wait(work, best, ms)
+
     def _match(self, work: _Work) -> list[_Work]:
-        """Match one segment; returns the work it gives rise to."""
+        """Match one segment; returns the work it gives rise to.
+
+        RANSAC's hypotheses come last (_last_resorts): most segments the yaw search's do not
+        resolve are several parts, or a part and a distractor, which the cuts, joins and carves
+        below resolve, and RANSAC, which registers a segment onto one model, never did. Tried
+        first (as match_segment's fallback) it took 18 % of a structured-light clutter frame."""
+        if work.ransac_only:
+            return self._match_by_ransac(work)
         segment = work.segment
         best, cands, ms = self._match_segment(segment)
         if best is not None:
@@ -939,6 +977,8 @@ class _FrameMatcher:
             if recentred is not None:
                 return self._accept_or_wait(work, recentred, ms)
         self.rejected.append((segment, cands, ms))
+        if self.params.coarse_strategy == "auto" and "oversize_mm" not in ms and "unexplained_f1" not in ms:
+            self.ransac_later.append(work)
         return []
 
     def _accept_or_wait(self, work: _Work, found: Candidate, ms: dict) -> list[_Work]:
@@ -1052,10 +1092,14 @@ class _FrameMatcher:
                                                    for p in placed])
         return best
 
-    def _match_segment(self, segment: SceneSegment, starts=None):
+    def _match_segment(self, segment: SceneSegment, starts=None, ransac: str | None = None):
+        """match_segment on this frame; RANSAC's hypotheses only on the last resort's call (`ransac`
+        RANSAC_ONLY): the pieces and unions tried on the way are tried without them."""
+        if ransac is None:
+            ransac = RANSAC_LATER if self.params.coarse_strategy == "auto" else RANSAC_FALLBACK
         best, cands, ms = match_segment(
             segment, self.depth, self.camera, self.T_base_camera, self.models, self.params, self.seg.plane,
-            self.seg.noise, self.labels, starts,
+            self.seg.noise, self.labels, starts, ransac,
         )
         for k, v in ms.items():
             if k in self.timings:

@@ -104,16 +104,16 @@ def T_camera_base() -> np.ndarray:
     return invert(T_BASE_CAMERA)
 
 
-def bench_outcomes(scene, holder, seed: int = 0):
+def bench_outcomes(scene, holder, seed: int = 0, params: DetectParams | None = None):
     """Detect in a bench scene (sim_drivers.perception_bench) as the benchmark of that seed does
-    (its RANSAC seeded with it too) and score it: (result, scored, outcome per ground-truth
-    object id)."""
+    (its RANSAC seeded with it too; with `params` instead of the benchmark's if given) and score
+    it: (result, scored, outcome per ground-truth object id)."""
     from dataclasses import replace
 
     from perception.detect import detect
     from sim_drivers import perception_bench as pb
 
-    params = replace(pb.DETECT_PARAMS, seed=seed)
+    params = replace(params or pb.DETECT_PARAMS, seed=seed)
     result = detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, params,
                     expected_plane=pb.BELT)
     scored = pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections], holder)

@@ -15,6 +15,7 @@ from perception_scenes import bench_outcomes
 from perception import detect as D
 from perception import verify
 from perception.detect import OVERSIZE_RATIO, detect, segment_scene
+from perception.geometry import pose, rotation_about
 from sim_drivers import perception_bench as pb
 
 
@@ -336,3 +337,68 @@ def test_a_sliver_no_model_explains_is_not_matched_into_a_wrong_pose(holder):
     assert "accepted_wrong" in matched.values(), "precondition: the sliver matched into a wrong pose"
     assert set(outcomes.values()) == {"success"}, outcomes
     assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+
+
+def _ransac_spy(monkeypatch):
+    """Per match_segment call, [its segment's pixels, its `ransac`, whether RANSAC ran in it]."""
+    calls = []
+    match, ransac = D.match_segment, D.coarse.ransac_hypotheses
+
+    def spied_match(segment, *args, **kwargs):
+        calls.append([segment.pixels, kwargs.get("ransac", args[9] if len(args) > 9 else D.RANSAC_FALLBACK), False])
+        return match(segment, *args, **kwargs)
+
+    def spied_ransac(*args, **kwargs):
+        calls[-1][2] = True
+        return ransac(*args, **kwargs)
+
+    monkeypatch.setattr(D, "match_segment", spied_match)
+    monkeypatch.setattr(D.coarse, "ransac_hypotheses", spied_ransac)
+    return calls
+
+
+def test_ransac_is_not_run_on_a_cluster_of_touching_parts_the_cuts_resolve(holder, monkeypatch):
+    scene = pb.make_scene(2, "clutter", holder, "structured_light", seed=1)
+    calls = _ransac_spy(monkeypatch)
+    largest = max(m.diameter for m in holder.models)
+    seg = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, None,
+                        OVERSIZE_RATIO * largest, holder.models)
+    pairs = []
+    for s in seg.segments:
+        if sum(1 for n in _parts_in(s, scene).values() if n > 0.1 * len(s.pixels)) < 2:
+            continue
+        best, _, _ = D.match_segment(s, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS,
+                                     seg.plane, seg.noise)
+        if best is None and calls[-1][2]:
+            pairs.append(s)
+    assert pairs, "precondition: touching parts in one cluster, on which match_segment's fallback runs RANSAC in vain"
+    calls.clear()
+    outcomes = _outcomes(scene, holder)
+    assert outcomes.count("success") == len(scene.parts), outcomes
+    for pair in pairs:  # matched, rejected and cut apart, without RANSAC
+        on_pair = [c for c in calls if np.array_equal(c[0], pair.pixels)]
+        assert on_pair and not any(ran for *_, ran in on_pair)
+
+
+@pytest.mark.parametrize("profile", ["structured_light", "stereo"])
+@pytest.mark.parametrize("index", [0, 1])  # a blank, a bracket
+def test_ransac_is_the_last_resort_of_a_part_nothing_else_finds(holder, monkeypatch, profile, index):
+    """The yaw search's placements all 25 mm and 40 deg off, so only RANSAC's hypotheses can find
+    the part. (A stand-in returns the true pose 2 mm and 3 deg off: on the demo parts FPFH + RANSAC
+    itself found no pose within 10 mm / 10 deg of 10 single parts, see the closing notes.)"""
+    scene = pb.make_scene(index, "single", holder, profile, seed=0)
+    (truth,) = scene.parts
+    yaw = D.coarse.yaw_hypotheses
+    off = pose(rotation_about((0, 0, 1), np.radians(40.0)), (25.0, 0.0, 0.0))
+    near_truth = truth.T_base_object @ pose(rotation_about((0, 0, 1), np.radians(3.0)), (2.0, 1.0, 0.0))
+    monkeypatch.setattr(D.coarse, "yaw_hypotheses", lambda *a, **k: [
+        D.coarse.Hypothesis(off @ h.T_base_part, h.score, h.source) for h in yaw(*a, **k)])
+    monkeypatch.setattr(D.coarse, "ransac_hypotheses", lambda f, model, *a, **k: [
+        D.coarse.Hypothesis(near_truth if model.name == truth.name else np.eye(4), 0.5, "ransac")])
+    calls = _ransac_spy(monkeypatch)
+    without = bench_outcomes(scene, holder, params=replace(pb.DETECT_PARAMS, ransac_min_yaw_score=1.01))[2]
+    assert set(without.values()) == {"rejected"}, "precondition: without RANSAC the part is not found"
+    calls.clear()
+    _, _, outcome = bench_outcomes(scene, holder)
+    assert set(outcome.values()) == {"success"}, outcome
+    assert {r for _, r, ran in calls if ran} == {D.RANSAC_ONLY}  # after everything else, and only there
