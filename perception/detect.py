@@ -938,14 +938,16 @@ class _FrameMatcher:
     def _match(self, work: _Work) -> list[_Work]:
         """Match one segment; returns the work it gives rise to.
 
-        RANSAC's hypotheses come last (_last_resorts): most segments the yaw search's do not
-        resolve are several parts, or a part and a distractor, which the cuts, joins and carves
-        below resolve, and RANSAC, which registers a segment onto one model, never did. Tried
-        first (as match_segment's fallback) it took 18 % of a structured-light clutter frame."""
+        A queued segment tries RANSAC's hypotheses last (_last_resorts): most segments the yaw
+        search's do not resolve are several parts, or a part and a distractor, which the cuts,
+        joins and carves below resolve, and RANSAC, which registers a segment onto one model,
+        found nothing on them. Tried first (as match_segment's fallback) it took 15-23 % of a
+        cluttered frame."""
         if work.ransac_only:
             return self._match_by_ransac(work)
         segment = work.segment
-        best, cands, ms = self._match_segment(segment)
+        later = RANSAC_LATER if self.params.coarse_strategy == "auto" else RANSAC_FALLBACK
+        best, cands, ms = self._match_segment(segment, ransac=later)
         if best is not None:
             return self._accept_or_wait(work, best, ms)
         trimmed = self._trimmed(work)
@@ -977,7 +979,7 @@ class _FrameMatcher:
             if recentred is not None:
                 return self._accept_or_wait(work, recentred, ms)
         self.rejected.append((segment, cands, ms))
-        if self.params.coarse_strategy == "auto" and "oversize_mm" not in ms and "unexplained_f1" not in ms:
+        if later == RANSAC_LATER and "oversize_mm" not in ms and "unexplained_f1" not in ms:
             self.ransac_later.append(work)
         return []
 
@@ -1092,11 +1094,11 @@ class _FrameMatcher:
                                                    for p in placed])
         return best
 
-    def _match_segment(self, segment: SceneSegment, starts=None, ransac: str | None = None):
-        """match_segment on this frame; RANSAC's hypotheses only on the last resort's call (`ransac`
-        RANSAC_ONLY): the pieces and unions tried on the way are tried without them."""
-        if ransac is None:
-            ransac = RANSAC_LATER if self.params.coarse_strategy == "auto" else RANSAC_FALLBACK
+    def _match_segment(self, segment: SceneSegment, starts=None, ransac: str = RANSAC_FALLBACK):
+        """match_segment on this frame. The pieces and unions tried on the way (carves, joins) have
+        RANSAC as their fallback: they are not queued, so they have no last resort, and a bracket
+        of two fragments in stereo clutter (seed 2, scene 27) was found only through RANSAC's
+        hypotheses on their union."""
         best, cands, ms = match_segment(
             segment, self.depth, self.camera, self.T_base_camera, self.models, self.params, self.seg.plane,
             self.seg.noise, self.labels, starts, ransac,
@@ -1259,11 +1261,13 @@ class _FrameMatcher:
 
 def prepare_models(models: Sequence[PartModel]) -> None:
     """Build what matching would otherwise build on first use: each model's raycasting scene and
-    its carving footprints (~1 s for the two demo parts, which the first cluttered frame paid).
+    its carving footprints (~1 s for the two demo parts, which the first cluttered frame paid),
+    and the compiled silhouette test (numba: compiled once, then loaded from its cache).
     This is model preparation, timed apart from the frames."""
     for model in models:
         mesh_scene(model)
         carve.prepare(model)
+        fine.silhouette_edges(model, np.array([0.0, 0.0, 1000.0]))
 
 
 def detect(
