@@ -16,8 +16,10 @@ its midpoint (_interval_terms).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
@@ -77,24 +79,48 @@ def silhouette_edges(
     e = model.edge_points
     if len(e) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
-    v, dist = _towards_camera(e, camera_in_part)
-    f1 = np.einsum("ij,ij->i", model.edge_face_normals[:, 0], v) > FRONT_FACING_COS
-    f2 = np.einsum("ij,ij->i", model.edge_face_normals[:, 1], v) > FRONT_FACING_COS
-    sil = f1 != f2
-    if leave_out_grazing and sil.any():
-        idx = np.flatnonzero(sil)  # (before the visibility test: no rays for what is left out)
-        sil[idx[beside_a_grazing_face(model, camera_in_part, idx)]] = False
-    if check_visibility and sil.any():
-        idx = np.flatnonzero(sil)
+    # (one compiled pass over every sample: the numpy version, at 3.7-4.8k samples a model, took
+    # 60 % of the call, called ~6 times a fit)
+    cam = np.asarray(camera_in_part, dtype=np.float64)
+    # (the cosines go in as arguments: numba would freeze module globals at compile time)
+    cosines = np.array([FRONT_FACING_COS, GRAZING_COS, PARTLY_SEEN_COS])
+    idx = np.flatnonzero(_silhouette_candidates(e, model.edge_face_normals, cam, leave_out_grazing, cosines))
+    v, dist = _towards_camera(e[idx], cam)
+    if check_visibility and len(idx):
         rays = np.empty((idx.size, 6), dtype=np.float32)
-        rays[:, :3] = camera_in_part
-        rays[:, 3:] = -v[idx]
+        rays[:, :3] = cam
+        rays[:, 3:] = -v
         t = mesh_scene(model).cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        visible = t > dist[idx] - 0.05  # nothing of the part in front of the edge
-        sil[idx[~visible]] = False
-    m = np.cross(model.edge_dirs[sil], v[sil])
-    m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-12)
-    return e[sil], m, np.flatnonzero(sil)
+        visible = t > dist - 0.05  # nothing of the part in front of the edge
+        idx, v = idx[visible], v[visible]
+    d = model.edge_dirs[idx]
+    m = np.empty_like(v)  # d x v, written out (np.cross costs several times more here)
+    m[:, 0] = d[:, 1] * v[:, 2] - d[:, 2] * v[:, 1]
+    m[:, 1] = d[:, 2] * v[:, 0] - d[:, 0] * v[:, 2]
+    m[:, 2] = d[:, 0] * v[:, 1] - d[:, 1] * v[:, 0]
+    m /= np.maximum(np.sqrt(np.einsum("ij,ij->i", m, m))[:, None], 1e-12)
+    return e[idx], m, idx
+
+
+@numba.njit(cache=True, nogil=True)
+def _silhouette_candidates(e, face_normals, cam, leave_out_grazing, cosines):
+    """Samples with one adjacent face towards the camera and one turned away (and, with
+    leave_out_grazing, neither face at grazing incidence: beside_a_grazing_face). cosines:
+    FRONT_FACING_COS, GRAZING_COS, PARTLY_SEEN_COS."""
+    front, grazing, partly = cosines[0], cosines[1], cosines[2]
+    out = np.zeros(e.shape[0], dtype=np.bool_)
+    for i in range(e.shape[0]):
+        vx, vy, vz = cam[0] - e[i, 0], cam[1] - e[i, 1], cam[2] - e[i, 2]
+        r = math.sqrt(vx * vx + vy * vy + vz * vz)
+        vx, vy, vz = vx / r, vy / r, vz / r
+        c1 = face_normals[i, 0, 0] * vx + face_normals[i, 0, 1] * vy + face_normals[i, 0, 2] * vz
+        c2 = face_normals[i, 1, 0] * vx + face_normals[i, 1, 1] * vy + face_normals[i, 1, 2] * vz
+        if (c1 > front) == (c2 > front):
+            continue
+        if leave_out_grazing and (grazing < c1 <= partly or grazing < c2 <= partly):
+            continue
+        out[i] = True
+    return out
 
 
 # Between these cosines of the incidence a face is partly returned (structured light fades out
