@@ -20,7 +20,7 @@ the reach from the mesh list nothing (a point there is farther than any correspo
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numba
 import numpy as np
@@ -57,36 +57,12 @@ class ClosestPointGrid:
 
     def arrays(self, prefix: str) -> dict[str, np.ndarray]:
         """The grid as named arrays (for the model cache)."""
-        return {
-            f"{prefix}origin": self.origin,
-            f"{prefix}voxel_mm": np.array(self.voxel_mm),
-            f"{prefix}shape": self.shape,
-            f"{prefix}reach_mm": np.array(self.reach_mm),
-            f"{prefix}start": self.start,
-            f"{prefix}entries": self.entries,
-            f"{prefix}centre_mm": self.centre_mm,
-            f"{prefix}triangles": self.triangles,
-            f"{prefix}triangle_normals": self.triangle_normals,
-            f"{prefix}facet_of": self.facet_of,
-            f"{prefix}facets": self.facets,
-        }
+        return {prefix + f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str) -> ClosestPointGrid:
-        a = {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}
-        return cls(
-            origin=a["origin"],
-            voxel_mm=float(a["voxel_mm"]),
-            shape=a["shape"],
-            reach_mm=float(a["reach_mm"]),
-            start=a["start"],
-            entries=a["entries"],
-            centre_mm=a["centre_mm"],
-            triangles=a["triangles"],
-            triangle_normals=a["triangle_normals"],
-            facet_of=a["facet_of"],
-            facets=a["facets"],
-        )
+        values = {f.name: arrays[prefix + f.name] for f in fields(cls)}
+        return cls(**{**values, "voxel_mm": float(values["voxel_mm"]), "reach_mm": float(values["reach_mm"])})
 
 
 def closest_points(grid: ClosestPointGrid, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
