@@ -5,7 +5,8 @@ scene point. open3d's query (on the mesh split to 5 mm edges, which it needs to 
 models.mesh_scene) costs 1.2-1.7 us a point and holds the GIL: 32 ms a frame on time-of-flight
 single parts, a third of the fine stage. Here a grid of 1 mm voxels around the model lists, for each
 voxel, every face that can hold the closest point of some point inside it, and a compiled loop
-tests only those: 2.5-3.2 ms for 20k points on the demo parts, the same distances within 2e-5 mm.
+tests only those: 2.7-3.2 ms for 20k points about the demo parts (open3d: 25-29 ms), the same
+distances within 2e-5 mm (open3d's float32), and a brute-force search's within 1e-9 mm.
 
 Which faces a voxel lists. With c the voxel centre, h its half diagonal and p any point inside,
 |d_T(p) - d_T(c)| <= h for every triangle T, so only triangles with d_T(c) <= min_T d_T(c) + 2h can
