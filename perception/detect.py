@@ -941,7 +941,7 @@ class _FrameMatcher:
         A queued segment tries RANSAC's hypotheses last (_last_resorts): most segments the yaw
         search's do not resolve are several parts, or a part and a distractor, which the cuts,
         joins and carves below resolve, and RANSAC, which registers a segment onto one model,
-        found nothing on them. Tried first (as match_segment's fallback) it took 15-23 % of a
+        found nothing on them. Tried first (as match_segment's fallback) it took 8-23 % of a
         cluttered frame."""
         if work.ransac_only:
             return self._match_by_ransac(work)
