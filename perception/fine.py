@@ -82,9 +82,7 @@ def silhouette_edges(
     # (one compiled pass over every sample: the numpy version, at 3.7-4.8k samples a model, took
     # 60 % of the call, called ~6 times a fit)
     cam = np.asarray(camera_in_part, dtype=np.float64)
-    # (the cosines go in as arguments: numba would freeze module globals at compile time)
-    cosines = np.array([FRONT_FACING_COS, GRAZING_COS, PARTLY_SEEN_COS])
-    idx = np.flatnonzero(_silhouette_candidates(e, model.edge_face_normals, cam, leave_out_grazing, cosines))
+    idx = np.flatnonzero(_silhouette_candidates(e, model.edge_face_normals, cam, leave_out_grazing, _cosines()))
     v, dist = _towards_camera(e[idx], cam)
     if check_visibility and len(idx):
         rays = np.empty((idx.size, 6), dtype=np.float32)
@@ -100,6 +98,12 @@ def silhouette_edges(
     m[:, 2] = d[:, 0] * v[:, 1] - d[:, 1] * v[:, 0]
     m /= np.maximum(np.sqrt(np.einsum("ij,ij->i", m, m))[:, None], 1e-12)
     return e[idx], m, idx
+
+
+def _cosines() -> np.ndarray:
+    """The silhouette test's cosines, read when called: numba would freeze module globals when it
+    compiles (a test varies GRAZING_COS)."""
+    return np.array([FRONT_FACING_COS, GRAZING_COS, PARTLY_SEEN_COS])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -138,9 +142,9 @@ def beside_a_grazing_face(model: PartModel, camera_in_part: np.ndarray, idx: np.
     beside a face at 0.23 (called seen) 0.42 mm short of it, a third to two thirds of their pairs
     outside their interval; lines beside faces at cos below 0.07 within 0.02 mm.
     """
-    v, _ = _towards_camera(model.edge_points[idx], camera_in_part)
-    cos = np.einsum("ikj,ij->ik", model.edge_face_normals[idx], v)
-    return np.any((cos > GRAZING_COS) & (cos <= PARTLY_SEEN_COS), axis=1)
+    # the rule silhouette_edges leaves them out by: of silhouette samples, the ones it drops
+    cam = np.asarray(camera_in_part, dtype=np.float64)
+    return ~_silhouette_candidates(model.edge_points[idx], model.edge_face_normals[idx], cam, True, _cosines())
 
 
 def outer_silhouette(model: PartModel, camera_in_part: np.ndarray, e: np.ndarray, m: np.ndarray, step_mm: float = 0.3) -> np.ndarray:
