@@ -119,3 +119,9 @@ def bench_outcomes(scene, holder, seed: int = 0, params: DetectParams | None = N
     scored = pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections], holder)
     outcomes = {t.object_id: outcome for t, (_, outcome, _) in zip(scene.parts, scored["per_part"], strict=True)}
     return result, scored, outcomes
+
+
+def assert_every_part_found_and_nothing_else(scored: dict, outcomes: dict) -> None:
+    """Every ground-truth part of a bench scene found right, and nothing accepted that is none."""
+    assert set(outcomes.values()) == {"success"}, outcomes
+    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0

@@ -10,7 +10,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from perception_scenes import bench_outcomes
+from perception_scenes import assert_every_part_found_and_nothing_else, bench_outcomes
 
 from perception import detect as D
 from perception import verify
@@ -248,8 +248,7 @@ def test_a_part_found_on_a_fragment_of_it_waits_for_the_segment_with_the_rest(ho
     _, unguarded = _sliver_scene_outcomes(holder, wait=False, screen=False)
     scored, outcomes = _sliver_scene_outcomes(holder, wait=True, screen=False)
     assert "accepted_wrong" in unguarded.values(), "precondition: a part accepted wrong on a fragment of it"
-    assert set(outcomes.values()) == {"success"}, outcomes
-    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+    assert_every_part_found_and_nothing_else(scored, outcomes)
 
 
 def test_fragments_are_joined_without_the_edge_of_a_part_found_beside_them(holder):
@@ -295,8 +294,7 @@ def test_a_segment_no_models_top_view_explains_is_rejected_without_refining_a_po
         assert best is None and cands == [] and refinements == 0
         assert D._rejection(segment, cands, ms).reason.startswith(D.UNEXPLAINED)
     _, scored, outcomes = bench_outcomes(scene, holder, 0)
-    assert set(outcomes.values()) == {"success"}, outcomes
-    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+    assert_every_part_found_and_nothing_else(scored, outcomes)
 
 
 def test_placements_recentred_onto_a_distractor_that_explain_little_of_it_are_not_refined(holder, monkeypatch):
@@ -323,8 +321,7 @@ def test_placements_recentred_onto_a_distractor_that_explain_little_of_it_are_no
     on_distractors.clear()
     _, scored, outcomes = bench_outcomes(scene, holder, 2)
     assert not any(on_distractors)
-    assert set(outcomes.values()) == {"success"}, outcomes
-    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+    assert_every_part_found_and_nothing_else(scored, outcomes)
 
 
 def test_a_sliver_no_model_explains_is_not_matched_into_a_wrong_pose(holder):
@@ -335,8 +332,7 @@ def test_a_sliver_no_model_explains_is_not_matched_into_a_wrong_pose(holder):
     _, matched = _sliver_scene_outcomes(holder, wait=False, screen=False)
     scored, outcomes = _sliver_scene_outcomes(holder, wait=False, screen=True)
     assert "accepted_wrong" in matched.values(), "precondition: the sliver matched into a wrong pose"
-    assert set(outcomes.values()) == {"success"}, outcomes
-    assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+    assert_every_part_found_and_nothing_else(scored, outcomes)
 
 
 def _ransac_spy(monkeypatch):
