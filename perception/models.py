@@ -40,20 +40,6 @@ TEMPLATE_CELL_RATIO = 0.5  # top-view template cell, as a share of the coarse vo
 _scene_lock = threading.Lock()
 
 
-def hull_points(model: PartModel) -> np.ndarray:
-    """The vertices of the model's convex hull (all its vertices if the hull is degenerate): its
-    projection covers every pixel whose ray can hit the model."""
-    pts = model.runtime.get("hull_points")
-    if pts is None:
-        v = np.asarray(model.vertices, dtype=np.float64)
-        try:
-            pts = v[ConvexHull(v).vertices]
-        except QhullError:
-            pts = v
-        model.runtime["hull_points"] = pts
-    return pts
-
-
 def mesh_scene(model: PartModel) -> o3d.t.geometry.RaycastingScene:
     """The model's raycasting scene in the part frame, built and committed once per model.
 

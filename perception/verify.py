@@ -26,12 +26,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import ConvexHull, QhullError, cKDTree
+from scipy.spatial import cKDTree
 
-from perception import closest
+from perception import closest, raster
 from perception.fine import outline_sides, silhouette_edges
 from perception.geometry import invert, plane_depth, plane_in_camera, project, transform_points
-from perception.models import closest_grid, hull_points, mesh_scene, nearest_rest_facet
+from perception.models import closest_grid, mesh_scene, nearest_rest_facet
 from perception.preprocess import grown
 from perception.types import Camera, EdgeObservations, ModelSpec, PartModel, Plane
 
@@ -106,73 +106,32 @@ def render_window(
 def render_model(
     model: PartModel, T_camera_part: np.ndarray, camera: Camera, margin_px: int = 2, incidence: bool = True
 ) -> Rendering:
-    """Raycast the mesh at T_camera_part through the camera's pixels covering its projection.
+    """The mesh at T_camera_part as the camera's pixel centres see it: its depth (and the
+    incidence of each pixel's ray) over render_window's window.
 
-    The window is not clipped to the image, so hits outside it measure truncation. Rays are cast
-    only through the pixels of the window that the model's convex hull covers (a ray elsewhere
-    cannot hit it): a 100 mm blank turned 45 deg fills half of its window. incidence=False: depth
-    alone (the smeared fit renders ~9 times a part and never looks at the surface angle; its
-    normals were a sixth of each rendering).
+    The window is not clipped to the image, so hits outside it measure truncation. Rasterised
+    (perception.raster): the same depths as casting a ray through every pixel centre, 4-8 times
+    faster (it was a third of verification). incidence=False: depth alone (the smeared fit renders
+    ~9 times a part and never looks at the surface angle).
     """
     window = render_window(model, T_camera_part, camera, margin_px)
     if window is None:
         return Rendering(0, 0, np.full((0, 0), np.inf), np.zeros((0, 0)))
     u0, v0, shape = window
-    hull_uv = project(transform_points(T_camera_part, hull_points(model)), camera)
-    vv, uu = _covered_pixels(hull_uv, u0, v0, shape)
-    # the camera ray (x, y, 1) of each pixel, in the part frame (the rotation keeps its length, so
-    # t_hit stays camera depth)
-    d_cam = np.empty((len(uu), 3))
-    d_cam[:, 0] = (uu - camera.cx) / camera.fx
-    d_cam[:, 1] = (vv - camera.cy) / camera.fy
-    d_cam[:, 2] = 1.0
-    rays = np.empty((len(uu), 6), dtype=np.float32)
-    rays[:, :3] = invert(T_camera_part)[:3, 3]
-    rays[:, 3:] = d_cam @ T_camera_part[:3, :3]
-    hit = mesh_scene(model).cast_rays(o3d.core.Tensor(rays))
-    flat = (vv - v0) * shape[1] + (uu - u0)
-    depth = np.full(shape[0] * shape[1], np.inf)
-    depth[flat] = hit["t_hit"].numpy()
+    vertices = transform_points(T_camera_part, model.vertices)
+    depth, seen = raster.rasterize(vertices, model.triangles, camera.fx, camera.fy, camera.cx, camera.cy, u0, v0, shape)
     if not incidence:
-        return Rendering(u0, v0, depth.reshape(shape), None)
-    nrm = hit["primitive_normals"].numpy()
-    cos_inc = np.zeros(shape[0] * shape[1])
-    cos_inc[flat] = np.abs(np.einsum("ij,ij->i", nrm, rays[:, 3:], dtype=np.float64)) / np.linalg.norm(d_cam, axis=1)
-    cos_inc[~np.isfinite(depth)] = 0.0
-    return Rendering(u0, v0, depth.reshape(shape), cos_inc.reshape(shape))
-
-
-def _covered_pixels(hull_uv: np.ndarray, u0: int, v0: int, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """(v, u) of the window pixels whose centres lie within a pixel of the convex hull of the
-    projected points hull_uv ((K, 2)); every pixel of the window where that hull is degenerate
-    (a plate seen exactly edge-on)."""
-    h, w = shape
-    rows = np.arange(v0, v0 + h, dtype=np.float64)
-    try:
-        polygon = hull_uv[ConvexHull(hull_uv).vertices]
-    except QhullError:
-        polygon = None
-    if polygon is None:
-        lo_u, hi_u = np.full(h, float(u0)), np.full(h, float(u0 + w - 1))
-    else:
-        a, b = polygon, np.roll(polygon, -1, axis=0)
-        dy = b[:, 1] - a[:, 1]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = (rows[:, None] - a[None, :, 1]) / dy[None]
-        on_edge = (s >= 0.0) & (s <= 1.0) & (dy[None] != 0.0)
-        x = a[None, :, 0] + s * (b[None, :, 0] - a[None, :, 0])
-        lo_u = np.where(on_edge, x, np.inf).min(axis=1)
-        hi_u = np.where(on_edge, x, -np.inf).max(axis=1)
-        # a pixel of margin all round (rays and projection round differently), rows included
-        lo_u = np.minimum(lo_u, np.minimum(np.r_[np.inf, lo_u[:-1]], np.r_[lo_u[1:], np.inf])) - 1.0
-        hi_u = np.maximum(hi_u, np.maximum(np.r_[-np.inf, hi_u[:-1]], np.r_[hi_u[1:], -np.inf])) + 1.0
-    first = np.clip(np.ceil(np.where(np.isfinite(lo_u), lo_u, u0 + w)), u0, u0 + w).astype(int)
-    end = np.clip(np.floor(np.where(np.isfinite(hi_u), hi_u, u0 - 1)) + 1, u0, u0 + w).astype(int)
-    counts = np.maximum(end - first, 0)
-    starts = np.cumsum(counts) - counts
-    vv = np.repeat(np.arange(v0, v0 + h), counts)
-    uu = np.arange(int(counts.sum())) - np.repeat(starts - first, counts)
-    return vv, uu
+        return Rendering(u0, v0, depth, None)
+    hit = seen >= 0
+    vv, uu = np.nonzero(hit)
+    ray = np.empty((len(vv), 3))  # (x, y, 1) of each hit pixel's ray
+    ray[:, 0] = (uu + u0 - camera.cx) / camera.fx
+    ray[:, 1] = (vv + v0 - camera.cy) / camera.fy
+    ray[:, 2] = 1.0
+    normals = raster.triangle_normals_camera(vertices, model.triangles)[seen[hit]]
+    cos_inc = np.zeros(shape)
+    cos_inc[hit] = np.abs(np.einsum("ij,ij->i", normals, ray)) / np.linalg.norm(ray, axis=1)
+    return Rendering(u0, v0, depth, cos_inc)
 
 
 def compare_depth(
