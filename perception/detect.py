@@ -28,7 +28,7 @@ from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError
 
 from perception import carve, coarse, fine, preprocess, smear, sweep, verify
-from perception.geometry import canonical_pose, invert, rotation_angle, transform_points
+from perception.geometry import canonical_pose, invert, pose, rotation_angle, transform_points
 from perception.models import mesh_scene, near_symmetries
 from perception.types import (
     Camera,
@@ -630,6 +630,7 @@ def match_segment(
 
     ransac_only = ransac == RANSAC_ONLY and params.coarse_strategy == "auto"
     top = max(((h, m) for m in models for h in yaw[m.name][:1]), key=lambda hm: hm[0].score, default=None)
+    fast: Candidate | None = None
     if top is not None and not ransac_only:
         # fast path: the best top-view placement refined straight through to the finest gate and
         # verified once; most parts end here (saves a verification and a refinement restart)
@@ -642,6 +643,13 @@ def match_segment(
         nonlocal t
         done: list[np.ndarray] = []
         for h in hyps:
+            if fast is not None and h is top[0]:
+                # the fast path refined this start already, through a finer gate: its candidate
+                # stands for it. Refined again through the quick gates, it verified in none of the
+                # 70 segments whose fast path failed in 32 cluttered frames of the three sensors
+                done.append(fast.T_base_part)
+                candidates.append(fast)
+                continue
             r = fine.refine(segment.surface, segment.edges, model, h.T_base_part, T_base_camera, gates, 8,
                             **_rest(params, plane))
             t = timer.add("fine", t)
@@ -1262,12 +1270,14 @@ class _FrameMatcher:
 def prepare_models(models: Sequence[PartModel]) -> None:
     """Build what matching would otherwise build on first use: each model's raycasting scene and
     its carving footprints (~1 s for the two demo parts, which the first cluttered frame paid),
-    and the compiled silhouette test (numba: compiled once, then loaded from its cache).
-    This is model preparation, timed apart from the frames."""
+    and the compiled silhouette test, rasteriser and median filter (numba: compiled once, then
+    loaded from its cache). This is model preparation, timed apart from the frames."""
+    preprocess.median_filter(np.zeros((4, 4)), 3)
     for model in models:
         mesh_scene(model)
         carve.prepare(model)
         fine.silhouette_edges(model, np.array([0.0, 0.0, 1000.0]))
+        verify.render_model(model, pose(t=(0.0, 0.0, 1000.0)), Camera(64, 48, 50.0, 50.0, 32.0, 24.0))
 
 
 def detect(

@@ -7,12 +7,13 @@ flying pixels and outlines are easy to see.
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import open3d as o3d
-from numpy.lib.stride_tricks import sliding_window_view
 from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
@@ -496,25 +497,84 @@ def grown(mask: np.ndarray, r: int) -> np.ndarray:
 
 
 def median_filter(image: np.ndarray, size: int, where: np.ndarray | None = None, fill: float = np.nan) -> np.ndarray:
-    """ndimage.median_filter(image, size) (same result, edges mirrored the same way), 2-3x faster:
-    one partition over the size x size window view instead of scipy's rank filter, which took
-    17 ms for a 5 x 5 median over a 220 x 220 segment window. With `where` ((H, W) bool) only
-    those pixels are computed, the others are `fill`: a segment fills a fraction of its window."""
+    """ndimage.median_filter(image, size) (same result, edges mirrored the same way), for images
+    without NaN. With `where` ((H, W) bool) only those pixels are computed, the others are
+    `fill`: a segment fills a fraction of its window.
+
+    Each window's median comes out of a selection network (_median_network), compiled and run on
+    64 windows at once, without a branch: scipy's rank filter took 17 ms for a 5 x 5 median over
+    a 220 x 220 segment window, a numpy partition of the gathered windows 7, this 1-2 (two of them
+    a time-of-flight frame). Quickselect and insertion sort took 20, their branches mispredicted."""
     r = size // 2
-    k = size * size // 2
-    padded = np.pad(image, r, mode="symmetric")
+    padded = np.pad(np.asarray(image, dtype=np.float64), r, mode="symmetric")
     if where is None:
-        windows = sliding_window_view(padded, (size, size)).reshape(*image.shape, size * size)  # (a copy)
-        windows.partition(k, axis=2)
-        return windows[:, :, k]
+        where = np.ones(image.shape, dtype=bool)
     ys, xs = np.nonzero(where)
-    # gathered by flat index: a third faster than indexing the sliding-window view by (ys, xs)
-    stride = padded.shape[1]
-    offsets = (np.arange(size)[:, None] * stride + np.arange(size)[None]).ravel()
-    windows = padded.ravel()[(ys * stride + xs)[:, None] + offsets[None]]
-    windows.partition(k, axis=1)
-    out = np.full(image.shape, fill, dtype=windows.dtype)
-    out[ys, xs] = windows[:, k]
+    width, network = _median_network(size)
+    out = np.full(image.shape, fill, dtype=np.asarray(image).dtype)
+    out[ys, xs] = _window_medians(padded, size, ys, xs, network, width)
+    return out
+
+
+def _batcher_pairs(n: int) -> list[tuple[int, int]]:
+    """Batcher's odd-even merge sort of n (a power of two) wires: its compare-exchanges in order."""
+    pairs = []
+    p = 1
+    while p < n:
+        k = p
+        while k >= 1:
+            for j in range(k % p, n - k, 2 * k):
+                for i in range(min(k, n - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    return pairs
+
+
+@functools.cache
+def _median_network(size: int) -> tuple[int, np.ndarray]:
+    """(wires, (C, 2) compare-exchanges) that put the median of size * size values, padded with
+    +inf to a power of two of wires, on wire size * size // 2: Batcher's sorting network pruned to
+    the exchanges that wire depends on (153 of 191 for 5 x 5)."""
+    m = size * size
+    wires = 1 << max(m - 1, 1).bit_length()
+    needed, kept = {m // 2}, []
+    for i, j in reversed(_batcher_pairs(wires)):
+        if i in needed or j in needed:
+            kept.append((i, j))
+            needed |= {i, j}
+    return wires, np.array(kept[::-1], dtype=np.int64).reshape(-1, 2)
+
+
+MEDIAN_CHUNK = 64  # windows run through the network together (their wires stay in L1)
+
+
+@numba.njit(cache=True, nogil=True)
+def _window_medians(padded, size, ys, xs, network, wires):
+    """The median of the size x size window of `padded` whose top-left corner is each (ys, xs)."""
+    m = size * size
+    out = np.empty(len(ys))
+    w = np.empty((wires, MEDIAN_CHUNK))
+    for c0 in range(0, len(ys), MEDIAN_CHUNK):
+        count = min(MEDIAN_CHUNK, len(ys) - c0)
+        for p in range(count):
+            n = 0
+            for dy in range(size):
+                for dx in range(size):
+                    w[n, p] = padded[ys[c0 + p] + dy, xs[c0 + p] + dx]
+                    n += 1
+        for n in range(m, wires):
+            for p in range(count):
+                w[n, p] = np.inf
+        for q in range(network.shape[0]):
+            i, j = network[q, 0], network[q, 1]
+            for p in range(count):  # (a select, not a branch: the loop vectorises)
+                a, b = w[i, p], w[j, p]
+                w[i, p] = a if a < b else b
+                w[j, p] = b if a < b else a
+        for p in range(count):
+            out[c0 + p] = w[m // 2, p]
     return out
 
 

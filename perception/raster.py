@@ -122,8 +122,8 @@ def _clip_span(lo, hi, y, px, py, qx, qy, s, tol):
     return lo, hi
 
 
-def triangle_normals_camera(vertices_camera: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Unit normal of every triangle (camera frame)."""
-    a, b, c = (vertices_camera[triangles[:, i]] for i in range(3))
+def triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Unit normal of every triangle, in the vertices' frame."""
+    a, b, c = (vertices[triangles[:, i]] for i in range(3))
     n = np.cross(b - a, c - a)
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)

@@ -400,3 +400,34 @@ def test_ransac_is_the_last_resort_of_a_part_nothing_else_finds(holder, monkeypa
     # once everything else has rejected the blank's segment (a bracket is found through RANSAC
     # as the fallback of a piece tried on the way)
     assert {r for _, r, ran in calls if ran} == {D.RANSAC_ONLY}
+
+
+def test_the_fast_paths_start_is_not_refined_again_when_it_fails(holder, monkeypatch):
+    """Where the fast path's pose of the best top-view placement fails verification, the other
+    placements are tried, and its own candidate stands for that placement: no start is refined
+    twice. Structured light seed 1 scene 0: a bracket whose best placement fails and whose third
+    is found."""
+    scene = pb.make_scene(0, "clutter", holder, "structured_light", seed=1)
+    starts = []
+    refine = D.fine.refine
+
+    def spied_refine(surface, edges, model, T, *args, **kwargs):
+        starts.append(T.copy())
+        return refine(surface, edges, model, T, *args, **kwargs)
+
+    monkeypatch.setattr(D.fine, "refine", spied_refine)
+    largest = max(m.diameter for m in holder.models)
+    seg = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, None,
+                        OVERSIZE_RATIO * largest, holder.models)
+    tried = 0
+    for s in seg.segments:
+        starts.clear()
+        best, cands, _ = D.match_segment(s, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models,
+                                         pb.DETECT_PARAMS, seg.plane, seg.noise)
+        if best is not None and any(not c.verdict.accepted for c in cands) and len(starts) >= 3:
+            tried += 1
+        repeated = [i for i in range(len(starts)) for j in range(i) if np.array_equal(starts[i], starts[j])]
+        assert not repeated, f"segment {s.index}: starts refined twice"
+    assert tried, "precondition: a part found after its fast path failed, among other placements"
+    _, scored, outcomes = bench_outcomes(scene, holder, seed=1)
+    assert_every_part_found_and_nothing_else(scored, outcomes)

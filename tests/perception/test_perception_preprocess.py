@@ -184,19 +184,35 @@ def test_resting_pose_helper_puts_parts_on_the_belt():
     assert T[2, 3] == 0.0
 
 
-@pytest.mark.parametrize("size", [3, 5])
+@pytest.mark.parametrize("ties", [False, True])
+@pytest.mark.parametrize("size", [3, 5, 7])
 @pytest.mark.parametrize("shape", [(60, 90), (5, 7), (2, 3)])
-def test_median_filter_is_scipys(size, shape):
+def test_median_filter_is_scipys(size, shape, ties):
     from scipy import ndimage
 
     from perception.preprocess import median_filter
 
     image = np.random.default_rng(size).normal(size=shape)
+    if ties:  # many equal values in a window (a flat face, the zeros around a segment)
+        image = np.round(image)
     image[0, :2] = np.inf  # no return counts as far away
     assert np.array_equal(median_filter(image, size), ndimage.median_filter(image, size=size))
     where = np.random.default_rng(size + 1).random(shape) < 0.3  # only these pixels, the rest filled
     expected = np.where(where, ndimage.median_filter(image, size=size), -1.0)
     assert np.array_equal(median_filter(image, size, where, fill=-1.0), expected)
+
+
+@pytest.mark.parametrize("wires", [4, 8, 16])
+def test_the_median_filters_network_sorts_every_input_of_zeros_and_ones(wires):
+    """Batcher's network, of which the median filter keeps what its median depends on, sorts
+    every 0-1 input, so it sorts every input (the 0-1 principle)."""
+    from perception.preprocess import _batcher_pairs
+
+    bits = (np.arange(1 << wires)[:, None] >> np.arange(wires)[None]) & 1
+    for i, j in _batcher_pairs(wires):
+        lo, hi = np.minimum(bits[:, i], bits[:, j]), np.maximum(bits[:, i], bits[:, j])
+        bits[:, i], bits[:, j] = lo, hi
+    assert np.all(np.diff(bits, axis=1) >= 0)
 
 
 @pytest.mark.parametrize("shape, r", [((60, 80), 1), ((60, 80), 2), ((23, 31), 5), ((7, 3), 4), ((1, 9), 2), ((12, 12), 0)])
