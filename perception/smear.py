@@ -197,13 +197,20 @@ class _Scene:
         X_cam = np.stack([x, y, z], axis=-1)
         R_cb = self.T_camera_base[:3, :3]
         e1, e2, up = self.axes
-        X_base = X_cam @ self.T_base_camera[:3, :3].T + self.T_base_camera[:3, 3]
-        turn = np.cross(up, X_base - centre) * np.radians(1.0)
-        motions = [np.broadcast_to(R_cb @ e1, X_cam.shape), np.broadcast_to(R_cb @ e2, X_cam.shape), turn @ R_cb.T]
+        a = X_cam @ self.T_base_camera[:3, :3].T + self.T_base_camera[:3, 3] - centre
+        turn = np.empty_like(a)  # up x a, written out (np.cross costs several times more)
+        turn[:, 0] = up[1] * a[:, 2] - up[2] * a[:, 1]
+        turn[:, 1] = up[2] * a[:, 0] - up[0] * a[:, 2]
+        turn[:, 2] = up[0] * a[:, 1] - up[1] * a[:, 0]
+        turn *= np.radians(1.0)
+        # the shifts move every point alike (one camera-frame vector), the turn each its own
+        motions = [R_cb @ e1, R_cb @ e2, turn @ R_cb.T]
+        z2 = z**2
         out = np.empty((3, len(z), 2))
         for k, dX in enumerate(motions):
-            out[k, :, 0] = cam.fx * (dX[:, 0] * z - x * dX[:, 2]) / z**2
-            out[k, :, 1] = cam.fy * (dX[:, 1] * z - y * dX[:, 2]) / z**2
+            dX = np.atleast_2d(dX)
+            out[k, :, 0] = cam.fx * (dX[:, 0] * z - x * dX[:, 2]) / z2
+            out[k, :, 1] = cam.fy * (dX[:, 1] * z - y * dX[:, 2]) / z2
         return out
 
     def compared(self, sharp: np.ndarray) -> np.ndarray:
@@ -286,8 +293,10 @@ def fit(
             where[compared] = moving
             e1, e2, _ = scene.axes
             motion = scene.image_motion(predicted, centre + p[0] * e1 + p[1] * e2, where)
+            rows = np.flatnonzero(moving)  # (indexed once: the mask thrice was a sixth of the fit)
+            gu_m, gv_m = gu[rows], gv[rows]
             for k in range(3):  # r = O - P(u - motion)
-                J[moving, k] = gu[moving] * motion[k, :, 0] + gv[moving] * motion[k, :, 1]
+                J[rows, k] = gu_m * motion[k, :, 0] + gv_m * motion[k, :, 1]
         J[:, 3] = -(scene.blurred(sharp, p[3] + STEP_PX) - predicted)[compared] / STEP_PX
         w = _cauchy_weights(r, scale)
         H = J.T @ (J * w[:, None])
