@@ -10,8 +10,10 @@ A pose here is T_base_part; RANSAC registers source = scene segment onto target 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import open3d as o3d
 from scipy import ndimage
@@ -103,26 +105,49 @@ class _HeightRaster:
             )
         return self._windows[gate_z]
 
-    def _padded_index(self, coordinate: np.ndarray, axis: int) -> np.ndarray:
-        v = (coordinate - self.origin[axis]) / self.cell
-        np.floor(v, out=v)
-        v += 1.0
-        np.clip(v, 0.0, self.top.shape[axis] + 1, out=v)
-        return v.astype(np.intp)
-
     def hit_share(self, points: np.ndarray, thetas: np.ndarray, centre_from: np.ndarray,
                   centre_to: np.ndarray, gate_z: float) -> np.ndarray:
         """(K,) share of `points` that land on a surface of the raster when turned about z by each
         theta with centre_from moved onto centre_to ((2,), or (K, 2): one per theta)."""
-        c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
-        x = points[:, 0] - centre_from[0]
-        y = points[:, 1] - centre_from[1]
+        thetas = np.asarray(thetas, dtype=np.float64)
         to = np.asarray(centre_to, dtype=np.float64).reshape(-1, 2)  # one centre, or one per placement
-        cell = self._padded_index(c * x - s * y + to[:, :1], 0) * self._padded_width
-        cell += self._padded_index(s * x + c * y + to[:, 1:], 1)
         highest, lowest = self._window(gate_z)
-        z = points[:, 2]
-        return ((z <= highest[cell]) & (z >= lowest[cell])).mean(axis=1)
+        return _hit_shares(np.ascontiguousarray(points, dtype=np.float64), np.cos(thetas), np.sin(thetas),
+                           float(centre_from[0]), float(centre_from[1]), to, highest, lowest,
+                           float(self.origin[0]), float(self.origin[1]), float(self.cell),
+                           self.top.shape[0] + 1, self.top.shape[1] + 1, self._padded_width)
+
+
+@numba.njit(cache=True, nogil=True)
+def _hit_shares(points, cos_t, sin_t, from_x, from_y, to, highest, lowest, origin_x, origin_y, cell,
+                last_x, last_y, width):
+    """_HeightRaster.hit_share, one compiled pass per yaw (as numpy it built (K, N) arrays of
+    coordinates and cells, a tenth of a cluttered frame). The same arithmetic in the same order,
+    so the same cells: the padded index floor((v - origin) / cell) + 1, clipped to the sentinels."""
+    n = points.shape[0]
+    out = np.empty(len(cos_t))
+    for k in range(len(cos_t)):
+        c, s = cos_t[k], sin_t[k]
+        tx, ty = (to[k, 0], to[k, 1]) if to.shape[0] > 1 else (to[0, 0], to[0, 1])
+        hits = 0
+        for i in range(n):
+            x = points[i, 0] - from_x
+            y = points[i, 1] - from_y
+            u = min(max(math.floor(((c * x - s * y + tx) - origin_x) / cell) + 1.0, 0.0), last_x)
+            v = min(max(math.floor(((s * x + c * y + ty) - origin_y) / cell) + 1.0, 0.0), last_y)
+            at = int(u) * width + int(v)
+            z = points[i, 2]
+            if z <= highest[at] and z >= lowest[at]:
+                hits += 1
+        out[k] = hits / n if n else np.nan  # (as numpy's mean of nothing)
+    return out
+
+
+def warm_up() -> None:
+    """Load the compiled lookup (numba: compiled once per clone, then loaded from its cache, which
+    takes a few hundred ms the first time a process calls it)."""
+    raster = _HeightRaster(np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]), 1.0)
+    raster.hit_share(np.zeros((1, 3)), np.zeros(1), np.zeros(2), np.zeros(2), 1.0)
 
 
 def _rot_z(theta: np.ndarray) -> np.ndarray:

@@ -1270,9 +1270,10 @@ class _FrameMatcher:
 def prepare_models(models: Sequence[PartModel]) -> None:
     """Build what matching would otherwise build on first use: each model's raycasting scene and
     its carving footprints (~1 s for the two demo parts, which the first cluttered frame paid),
-    and the compiled silhouette test, rasteriser and median filter (numba: compiled once, then
-    loaded from its cache). This is model preparation, timed apart from the frames."""
+    and the compiled silhouette test, rasteriser, median filter and yaw lookup (numba: compiled
+    once, then loaded from its cache). This is model preparation, timed apart from the frames."""
     preprocess.median_filter(np.zeros((4, 4)), 3)
+    coarse.warm_up()
     for model in models:
         mesh_scene(model)
         carve.prepare(model)
