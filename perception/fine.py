@@ -62,13 +62,6 @@ def _formal_sigma(H: np.ndarray) -> np.ndarray:
         return np.full(6, np.inf)
 
 
-def _towards_camera(points: np.ndarray, camera_in_part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit vectors from the points to the camera, and the distances."""
-    v = camera_in_part[None] - points
-    dist = np.linalg.norm(v, axis=1)
-    return v / dist[:, None], dist
-
-
 def silhouette_edges(
     model: PartModel, camera_in_part: np.ndarray, check_visibility: bool = True, leave_out_grazing: bool = False
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -83,21 +76,38 @@ def silhouette_edges(
     # 60 % of the call, called ~6 times a fit)
     cam = np.asarray(camera_in_part, dtype=np.float64)
     idx = np.flatnonzero(_silhouette_candidates(e, model.edge_face_normals, cam, leave_out_grazing, _cosines()))
-    v, dist = _towards_camera(e[idx], cam)
+    # (the rest compiled too: as numpy its dozen small steps cost as much as the ray cast)
+    m, rays, dist = _edge_normals_and_rays(e, model.edge_dirs, idx, cam)
     if check_visibility and len(idx):
-        rays = np.empty((idx.size, 6), dtype=np.float32)
-        rays[:, :3] = cam
-        rays[:, 3:] = -v
         t = mesh_scene(model).cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
         visible = t > dist - 0.05  # nothing of the part in front of the edge
-        idx, v = idx[visible], v[visible]
-    d = model.edge_dirs[idx]
-    m = np.empty_like(v)  # d x v, written out (np.cross costs several times more here)
-    m[:, 0] = d[:, 1] * v[:, 2] - d[:, 2] * v[:, 1]
-    m[:, 1] = d[:, 2] * v[:, 0] - d[:, 0] * v[:, 2]
-    m[:, 2] = d[:, 0] * v[:, 1] - d[:, 1] * v[:, 0]
-    m /= np.maximum(np.sqrt(np.einsum("ij,ij->i", m, m))[:, None], 1e-12)
+        idx, m = idx[visible], m[visible]
     return e[idx], m, idx
+
+
+@numba.njit(cache=True, nogil=True)
+def _edge_normals_and_rays(e, edge_dirs, idx, cam):
+    """For the samples idx: the image-plane normal m = d x v / |d x v| (v the unit vector to the
+    camera, d the edge direction), the ray from the camera towards each (float32, as open3d casts
+    them) and the distance to it."""
+    n = len(idx)
+    m = np.empty((n, 3))
+    rays = np.empty((n, 6), dtype=np.float32)
+    dist = np.empty(n)
+    for k in range(n):
+        i = idx[k]
+        vx, vy, vz = cam[0] - e[i, 0], cam[1] - e[i, 1], cam[2] - e[i, 2]
+        r = math.sqrt(vx * vx + vy * vy + vz * vz)
+        vx, vy, vz = vx / r, vy / r, vz / r
+        dist[k] = r
+        rays[k, 0], rays[k, 1], rays[k, 2] = cam[0], cam[1], cam[2]
+        rays[k, 3], rays[k, 4], rays[k, 5] = -vx, -vy, -vz
+        dx, dy, dz = edge_dirs[i, 0], edge_dirs[i, 1], edge_dirs[i, 2]
+        mx, my, mz = dy * vz - dz * vy, dz * vx - dx * vz, dx * vy - dy * vx
+        # (summed in the order numpy's einsum sums three products: the same normals to the bit)
+        norm = max(math.sqrt((mx * mx + mz * mz) + my * my), 1e-12)
+        m[k, 0], m[k, 1], m[k, 2] = mx / norm, my / norm, mz / norm
+    return m, rays, dist
 
 
 def _cosines() -> np.ndarray:

@@ -202,3 +202,29 @@ def test_a_bracket_beside_a_grazing_face_is_not_pulled_off_by_it(holder, monkeyp
     assert max(fitted) > 0.07, "precondition: a bracket pulled off by a grazing face's edge"
     assert max(left_out) < 0.03
     assert len(left_out) >= len(fitted)
+
+
+def test_silhouette_normals_lie_across_the_edge_and_the_view_and_samples_are_unoccluded(models):
+    """m is the unit normal to both the edge and the viewing ray, and a sample kept is the first
+    thing of the part on its ray from the camera (ray cast against the mesh, every sample)."""
+    import open3d as o3d
+
+    from perception.models import mesh_scene
+
+    rng = np.random.default_rng(1)
+    for name in models:
+        model = models[name]
+        for _ in range(10):
+            cam = rng.normal(size=3)
+            cam *= rng.uniform(300.0, 900.0) / np.linalg.norm(cam)
+            e, m, idx = fine.silhouette_edges(model, cam)
+            assert len(idx) > 20
+            view = (cam[None] - e) / np.linalg.norm(cam[None] - e, axis=1, keepdims=True)
+            np.testing.assert_allclose(np.linalg.norm(m, axis=1), 1.0, atol=1e-12)
+            np.testing.assert_allclose(np.einsum("ij,ij->i", m, model.edge_dirs[idx]), 0.0, atol=1e-9)
+            np.testing.assert_allclose(np.einsum("ij,ij->i", m, view), 0.0, atol=1e-9)
+            _, _, every = fine.silhouette_edges(model, cam, check_visibility=False)
+            rays = np.hstack([np.broadcast_to(cam, (len(every), 3)), -(cam[None] - model.edge_points[every])])
+            t = mesh_scene(model).cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+            unoccluded = every[t > 1.0 - 0.05 / np.linalg.norm(cam[None] - model.edge_points[every], axis=1)]
+            assert set(idx) == set(unoccluded)
