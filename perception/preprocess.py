@@ -502,9 +502,10 @@ def median_filter(image: np.ndarray, size: int, where: np.ndarray | None = None,
     `fill`: a segment fills a fraction of its window.
 
     Each window's median comes out of a selection network (_median_network), compiled and run on
-    64 windows at once, without a branch: scipy's rank filter took 17 ms for a 5 x 5 median over
-    a 220 x 220 segment window, a numpy partition of the gathered windows 7, this 1-2 (two of them
-    a time-of-flight frame). Quickselect and insertion sort took 20, their branches mispredicted."""
+    64 windows at once, without a branch. A 5 x 5 median of every pixel of a 220 x 220 window took
+    21 ms in scipy's rank filter, 12 as a numpy partition of the gathered windows, 8 this way (a
+    time-of-flight segment takes two); a compiled quickselect or insertion sort took 20, their
+    branches mispredicted."""
     r = size // 2
     padded = np.pad(np.asarray(image, dtype=np.float64), r, mode="symmetric")
     if where is None:
