@@ -6,10 +6,11 @@ pixel centre lies inside the triangle's projection (a pinhole maps the triangle'
 image projectively, edges to edges), and then t = (n . a) / (n . (x, y, 1)) for the plane through
 vertex a with normal n. So each triangle is scanned over the pixel centres its projection holds,
 row by row, and the nearest t kept: the same depth as the ray cast, in float64 rather than
-open3d's float32. Over 120 random views of the three demo meshes (1.5 M pixels hit) the hit
-pixels were the same but one, a centre 6e-6 px outside an outline edge that open3d's float32
-test counted in; rendering took 1.7 / 0.85 / 0.3 ms against open3d's 7.5 / 4.0 / 2.4 (blank,
-bracket, plate). tests/perception/test_perception_raster.py holds the agreement.
+open3d's float32. Over 120 random views of the blank, bracket and plate meshes (1.5 M pixels
+hit) the same pixels were hit, at depths within 1.5e-3 mm but for one: there open3d's float32
+test counted a triangle 6e-6 px outside its outline edge, in front of the part's far wall.
+Rendering took 1.7 / 0.85 / 0.3 ms against open3d's 7.5 / 4.0 / 2.4 (blank, bracket, plate).
+tests/perception/test_perception_raster.py holds the agreement.
 """
 
 from __future__ import annotations
