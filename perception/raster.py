@@ -44,7 +44,7 @@ def rasterize(
     depth = np.full((h, w), np.inf)
     seen = np.full((h, w), -1, dtype=np.int64)
     if h > 0 and w > 0 and len(triangles):
-        _scan(np.ascontiguousarray(vertices_camera, dtype=np.float64), np.ascontiguousarray(triangles, dtype=np.int64),
+        _scan(np.ascontiguousarray(vertices_camera, dtype=np.float64), np.ascontiguousarray(triangles),
               fx, fy, cx, cy, u0, v0, depth, seen)
     return depth, seen
 
@@ -121,10 +121,3 @@ def _clip_span(lo, hi, y, px, py, qx, qy, s, tol):
     elif base < -tol:
         hi = lo - 1.0  # a horizontal edge with the row on its outer side
     return lo, hi
-
-
-def triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Unit normal of every triangle, in the vertices' frame."""
-    a, b, c = (vertices[triangles[:, i]] for i in range(3))
-    n = np.cross(b - a, c - a)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)

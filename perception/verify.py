@@ -128,19 +128,10 @@ def render_model(
     ray[:, 0] = (uu + u0 - camera.cx) / camera.fx
     ray[:, 1] = (vv + v0 - camera.cy) / camera.fy
     ray[:, 2] = 1.0
-    normals = (_triangle_normals(model) @ T_camera_part[:3, :3].T)[seen[hit]]
+    normals = (closest_grid(model).triangle_normals @ T_camera_part[:3, :3].T)[seen[hit]]  # (part frame)
     cos_inc = np.zeros(shape)
     cos_inc[hit] = np.abs(np.einsum("ij,ij->i", normals, ray)) / np.linalg.norm(ray, axis=1)
     return Rendering(u0, v0, depth, cos_inc)
-
-
-def _triangle_normals(model: PartModel) -> np.ndarray:
-    """The unit normal of every triangle, part frame (computed once per model)."""
-    normals = model.runtime.get("triangle_normals")
-    if normals is None:
-        normals = raster.triangle_normals(model.vertices, model.triangles)
-        model.runtime["triangle_normals"] = normals
-    return normals
 
 
 def compare_depth(

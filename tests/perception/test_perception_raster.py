@@ -91,7 +91,7 @@ def test_incidence_normals_are_those_of_the_triangle_hit(mesh):
     same = np.isfinite(depth) & np.isfinite(ref) & (np.abs(depth - np.where(np.isfinite(ref), ref, 0.0)) < RAY_CAST_TOL_MM)
     same &= ~_beside_a_depth_step(ref, same)  # (an edge shared by two faces: either normal)
     assert same.sum() > 500
-    normals = raster.triangle_normals(vc, np.asarray(mesh.faces))[seen[same]]
+    normals = (mesh.face_normals @ T[:3, :3].T)[seen[same]]  # (camera frame)
     np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", normals, ref_normals[same])), 1.0, atol=1e-4)
 
 
