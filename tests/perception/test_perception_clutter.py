@@ -25,6 +25,13 @@ def _segments(scene, holder):
                          OVERSIZE_RATIO * largest).segments
 
 
+def _carved_segmentation(scene, holder):
+    """The frame's segmentation as detect makes it (oversize clusters carved by the models)."""
+    largest = max(m.diameter for m in holder.models)
+    return segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, None,
+                         OVERSIZE_RATIO * largest, holder.models)
+
+
 def _outcomes(scene, holder):
     result = detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS)
     dets = [(d.part_name, d.T_base_part) for d in result.detections]
@@ -356,9 +363,7 @@ def _ransac_spy(monkeypatch):
 def test_ransac_is_not_run_on_a_cluster_of_touching_parts_the_cuts_resolve(holder, monkeypatch):
     scene = pb.make_scene(2, "clutter", holder, "structured_light", seed=1)
     calls = _ransac_spy(monkeypatch)
-    largest = max(m.diameter for m in holder.models)
-    seg = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, None,
-                        OVERSIZE_RATIO * largest, holder.models)
+    seg = _carved_segmentation(scene, holder)
     pairs = []
     for s in seg.segments:
         if sum(1 for n in _parts_in(s, scene).values() if n > 0.1 * len(s.pixels)) < 2:
@@ -416,9 +421,7 @@ def test_the_fast_paths_start_is_not_refined_again_when_it_fails(holder, monkeyp
         return refine(surface, edges, model, T, *args, **kwargs)
 
     monkeypatch.setattr(D.fine, "refine", spied_refine)
-    largest = max(m.diameter for m in holder.models)
-    seg = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, None,
-                        OVERSIZE_RATIO * largest, holder.models)
+    seg = _carved_segmentation(scene, holder)
     tried = 0
     for s in seg.segments:
         starts.clear()
