@@ -111,6 +111,8 @@ class Candidate:
 
     @property
     def quality(self) -> float:
+        if self.refinement is not None and self.refinement.abandoned:
+            return -np.inf  # never verified: below every pose that was
         return verify.quality(self.verdict.scores)
 
 
@@ -461,14 +463,33 @@ def frame_limits(params: DetectParams, noise: SensorNoise | None = None) -> veri
 
 
 def _verify(model, fit, T_base_camera, depth, camera, segment, params, plane=None, noise=None, blocked=None):
-    """Verify a refined pose (fit: a fine.FineResult, or a bare 4x4 pose, as for a known truth)."""
+    """Verify a refined pose (fit: a fine.FineResult, or a bare 4x4 pose, as for a known truth).
+    A fit abandoned in its first gate is rejected unrendered (_abandoned)."""
     refinement = None if isinstance(fit, np.ndarray) else fit
+    if refinement is not None and refinement.abandoned:
+        return _abandoned(model, refinement)
     T = fit if refinement is None else refinement.T_base_part
     return verify.verify(
         model, T, T_base_camera, depth, camera, segment.surface, frame_limits(params, noise), segment.edges,
         plane=plane, blocked=blocked,
         rotation_sigma_deg=None if refinement is None else float(np.degrees(np.max(refinement.sigma_mm[:3]))),
     )
+
+
+def _abandoned(model: PartModel, fit: fine.FineResult) -> verify.Verdict:
+    """The rejection of a fit that ended its first gate explaining less of the segment's surface
+    than the recipe's min_fitness asks of the final pose. In 68 cluttered frames of the three
+    sensors no pose was accepted whose first gate held less than 0.86 of the surface, and 45 % of
+    the refinements of the starts that failed held less than 0.5."""
+    share = fit.first_gate_share
+    reason = (f"fit from this start explains {share:.2f} of the segment's surface within its first gate "
+              f"< {model.spec.min_fitness:.2f} (min_fitness): abandoned unverified")
+    return verify.Verdict(False, reason, {"first_gate_share": share})
+
+
+def _fit_limits(model: PartModel) -> dict:
+    """What a start's fit must hold after its first gate to be refined further (fine.refine)."""
+    return {"min_first_gate_share": model.spec.min_fitness}
 
 
 def _surroundings(
@@ -602,10 +623,12 @@ def match_segment(
 
     candidates: list[Candidate] = []
 
-    def refined(model: PartModel, T: np.ndarray, gates: tuple[float, ...], source: str) -> Candidate:
-        """The pose refined through `gates` (10 iterations each) and verified."""
+    def refined(model: PartModel, T: np.ndarray, gates: tuple[float, ...], source: str, start: bool = True) -> Candidate:
+        """The pose refined through `gates` (10 iterations each) and verified. A start (not a pose
+        verified already) may be abandoned after the first gate (_abandoned)."""
         nonlocal t
-        r = fine.refine(segment.surface, segment.edges, model, T, T_base_camera, gates, 10, **_rest(params, plane))
+        r = fine.refine(segment.surface, segment.edges, model, T, T_base_camera, gates, 10, **_rest(params, plane),
+                        **(_fit_limits(model) if start else {}))
         t = timer.add("fine", t)
         verdict = _verify(model, r, T_base_camera, depth, camera, segment, params, plane, noise, blocked)
         t = timer.add("verify", t)
@@ -651,7 +674,7 @@ def match_segment(
                 candidates.append(fast)
                 continue
             r = fine.refine(segment.surface, segment.edges, model, h.T_base_part, T_base_camera, gates, 8,
-                            **_rest(params, plane))
+                            **_rest(params, plane), **_fit_limits(model))
             t = timer.add("fine", t)
             if any(coarse.same_pose(r.T_base_part, d, model.symmetry_group, SAME_POSE_MM, SAME_POSE_DEG) for d in done):
                 continue
@@ -686,7 +709,7 @@ def match_segment(
         return None, candidates, timer.ms
     finals = []
     for quick in accepted[:FINE_TRIES]:
-        final = refined(quick.model, quick.T_base_part, FINE_GATES, quick.source)
+        final = refined(quick.model, quick.T_base_part, FINE_GATES, quick.source, start=False)
         if final.verdict.accepted:
             final, twins = told_from_twins(final)
             finals += [final, *twins]

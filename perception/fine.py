@@ -52,6 +52,10 @@ class FineResult:
     contour_inliers: int
     sigma_mm: np.ndarray  # (6,) 1-sigma of (rx, ry, rz [rad], tx, ty, tz [mm]) from the normal matrix
     converged: bool
+    # share of the surface points within the first gate at its end, and whether the fit stopped
+    # there for holding fewer than refine's min_first_gate_share
+    first_gate_share: float = float("nan")
+    abandoned: bool = False
 
 
 def _formal_sigma(H: np.ndarray) -> np.ndarray:
@@ -329,12 +333,16 @@ def refine(
     tolerance: float = 2e-6,
     belt: Plane | None = None,
     rest_sigma_mm: float = 0.0,
+    min_first_gate_share: float = 0.0,
 ) -> FineResult:
     """Robust Gauss-Newton from T_base_part through a schedule of correspondence gates.
 
     belt (base frame) and rest_sigma_mm > 0: the part lies on the belt, so the contact points of
     the rest facet nearest to the belt's orientation are held on it, each with 1-sigma
     rest_sigma_mm (see _rest_prior).
+    min_first_gate_share: with more than one gate, a fit that ends the first one holding less than
+    this share of the surface points within it stops there (FineResult.abandoned): the narrower
+    gates only tighten a pose within their reach, they do not bring in what lies beyond it.
     """
     grid = closest_grid(model)
     if max(gates_mm, default=0.0) > grid.reach_mm:
@@ -356,6 +364,8 @@ def refine(
         edge_steps = edge_steps[::every] if edge_steps is not None else None
     silhouette_from = np.full(3, np.inf)
     reach_mm = float(np.linalg.norm(model.vertices, axis=1).max())  # see _largest_motion_mm
+    first_gate_share = float("nan")
+    abandoned = False
     for k, gate in enumerate(gates_mm):
         converged = False
         # the wider gates only bring the pose into the basin: a third of the points do that as well
@@ -440,6 +450,11 @@ def refine(
                 # steps far below what the data can resolve: noise being chased
                 converged = True
                 break
+        if k == 0:
+            first_gate_share = s_in / len(p_gate) if len(p_gate) else 0.0
+            if len(gates_mm) > 1 and first_gate_share < min_first_gate_share:
+                abandoned = True
+                break
     sigma6 = _formal_sigma(H)
     return FineResult(
         T_base_part=invert(T_part_base),
@@ -450,4 +465,6 @@ def refine(
         contour_inliers=c_in,
         sigma_mm=sigma6,
         converged=converged,
+        first_gate_share=first_gate_share,
+        abandoned=abandoned,
     )

@@ -15,7 +15,7 @@ from perception_scenes import assert_every_part_found_and_nothing_else, bench_ou
 from perception import detect as D
 from perception import verify
 from perception.detect import OVERSIZE_RATIO, detect, segment_scene
-from perception.geometry import pose, rotation_about
+from perception.geometry import pose, pose_error, rotation_about
 from sim_drivers import perception_bench as pb
 
 
@@ -434,3 +434,28 @@ def test_the_fast_paths_start_is_not_refined_again_when_it_fails(holder, monkeyp
     assert tried, "precondition: a part found after its fast path failed, among other placements"
     _, scored, outcomes = bench_outcomes(scene, holder, seed=1)
     assert_every_part_found_and_nothing_else(scored, outcomes)
+
+
+@pytest.mark.parametrize(("profile", "seed", "index"), [("structured_light", 1, 2), ("stereo", 1, 6), ("tof", 1, 0)])
+def test_starts_abandoned_in_their_first_gate_change_no_segments_outcome(holder, monkeypatch, profile, seed, index):
+    """A start whose fit holds less of the segment's surface within its first gate than the
+    recipe's min_fitness is abandoned unverified. On every segment of a cluttered frame the part
+    found (or the rejection) is the one found when every start is refined and verified in full;
+    the frames hold touching parts, fragments and distractors, where most starts fail."""
+    scene = pb.make_scene(index, "clutter", holder, profile, seed=seed)
+    seg = _carved_segmentation(scene, holder)
+    abandoned = 0
+    for s in seg.segments:
+        args = (s, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS, seg.plane, seg.noise)
+        best, cands, _ = D.match_segment(*args)
+        abandoned += sum(c.refinement is not None and c.refinement.abandoned for c in cands)
+        assert all(not c.verdict.accepted for c in cands if c.refinement is not None and c.refinement.abandoned)
+        with monkeypatch.context() as m:
+            m.setattr(D, "_fit_limits", lambda model: {})
+            full, _, _ = D.match_segment(*args)
+        assert (best is None) == (full is None), s.index
+        if best is not None:
+            assert best.model.name == full.model.name
+            dt, dr = pose_error(best.T_base_part, full.T_base_part, best.model.symmetry_group)
+            assert dt < 0.01 and dr < 0.01, (s.index, dt, dr)
+    assert abandoned >= 3, "precondition: starts abandoned in the frame"

@@ -228,3 +228,43 @@ def test_silhouette_normals_lie_across_the_edge_and_the_view_and_samples_are_uno
             t = mesh_scene(model).cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
             unoccluded = every[t > 1.0 - 0.05 / np.linalg.norm(cam[None] - model.edge_points[every], axis=1)]
             assert set(idx) == set(unoccluded)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_fit_holding_little_of_the_surface_in_its_first_gate_is_abandoned_there(holder, seed):
+    """With min_first_gate_share, a fit stops after the first of its gates exactly when it holds less
+    than that share of the surface points within the gate; a fit that holds more runs on as it
+    would without the limit, to the bit. Starts from on the part to a diameter off it."""
+    from perception.detect import FAST_GATES, segment_scene
+    from sim_drivers import perception_bench as pb
+
+    rng = np.random.default_rng(seed)
+    outcomes = set()
+    for index in range(2):  # a blank and a bracket
+        scene = pb.make_scene(index, "single", holder, "structured_light", seed)
+        truth = scene.parts[0]
+        model = holder.by_name[truth.name]
+        seg = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT)
+        segment = max(seg.segments, key=lambda s: len(s.points))
+        rest = {"belt": seg.plane, "rest_sigma_mm": pb.DETECT_PARAMS.rest_prior_sigma_mm}
+        for offset in (3.0, 0.3 * model.diameter, 0.6 * model.diameter, 1.2 * model.diameter):
+            direction = rng.normal(size=2)
+            start = pose(None, np.r_[offset * direction / np.linalg.norm(direction), 0.0]) @ truth.T_base_object
+            args = (segment.surface, segment.edges, model, start, pb.T_BASE_CAMERA, FAST_GATES, 10)
+            limited = fine.refine(*args, **rest, min_first_gate_share=0.5)
+            free = fine.refine(*args, **rest)
+            assert limited.first_gate_share == free.first_gate_share
+            assert limited.abandoned == (limited.first_gate_share < 0.5), (truth.name, offset)
+            assert not free.abandoned
+            if limited.abandoned:
+                assert limited.iterations < free.iterations  # the gates after the first were not run
+            else:
+                assert np.array_equal(limited.T_base_part, free.T_base_part)
+                assert limited.iterations == free.iterations
+            outcomes.add(limited.abandoned)
+            # one gate is all the fit there is: nothing to abandon it for
+            single = fine.refine(segment.surface, segment.edges, model, start, pb.T_BASE_CAMERA, (4.0,), 10, **rest,
+                                 min_first_gate_share=1.0)
+            assert not single.abandoned
+    assert outcomes == {True, False}, "precondition: starts on both sides of the limit"
+
