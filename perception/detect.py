@@ -28,7 +28,14 @@ from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError
 
 from perception import carve, coarse, fine, preprocess, smear, sweep, verify
-from perception.geometry import canonical_pose, invert, pose, rotation_angle, transform_points
+from perception.geometry import (
+    canonical_pose,
+    hull_candidates,
+    invert,
+    pose,
+    rotation_angle,
+    transform_points,
+)
 from perception.models import mesh_scene, near_symmetries
 from perception.types import (
     Camera,
@@ -398,7 +405,8 @@ def _footprint_extent(points: np.ndarray, plane: Plane) -> float:
     T = coarse.plane_frame(plane, points.mean(axis=0))
     p = ((points - T[:3, 3]) @ T[:3, :3])[:, :2]
     try:
-        hull = p[ConvexHull(p).vertices]
+        q = p[hull_candidates(p)]
+        hull = q[ConvexHull(q).vertices]
     except QhullError:  # degenerate (collinear) footprint
         return float(np.linalg.norm(p.max(axis=0) - p.min(axis=0)))
     return float(np.max(np.linalg.norm(hull[:, None] - hull[None], axis=2)))
@@ -1293,10 +1301,13 @@ class _FrameMatcher:
 def prepare_models(models: Sequence[PartModel]) -> None:
     """Build what matching would otherwise build on first use: each model's raycasting scene and
     its carving footprints (~1 s for the two demo parts, which the first cluttered frame paid),
-    and the compiled silhouette test, rasteriser, median filter and yaw lookup (numba: compiled
-    once, then loaded from its cache). This is model preparation, timed apart from the frames."""
+    and the compiled silhouette test, rasteriser, median filter, yaw lookup, the fit's robust scale
+    and nearest-neighbour grid, and the footprint's hull candidates (numba: compiled once, then
+    loaded from its cache). This is model preparation, timed apart from the frames."""
     preprocess.median_filter(np.zeros((4, 4)), 3)
     coarse.warm_up()
+    fine.warm_up()
+    hull_candidates(np.zeros((3, 2)))
     for model in models:
         mesh_scene(model)
         carve.prepare(model)

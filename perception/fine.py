@@ -22,10 +22,9 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
 from scipy.special import ndtr
 
-from perception import closest
+from perception import closest, neighbours
 from perception.geometry import invert, se3_exp, transform_points
 from perception.models import closest_grid, mesh_scene, nearest_rest_facet, rest_contacts
 from perception.types import EdgeObservations, PartModel, Plane
@@ -246,10 +245,28 @@ def _interval_terms(d: np.ndarray, half: np.ndarray, sigma: float) -> tuple[np.n
     return g / c, c
 
 
+# Below this many residuals numba's median is quicker than numpy's (about 15 us against 80 at 2000,
+# numpy's call overhead), above it slower (115 against 93 at 6000). Both are exact order
+# statistics: the same scale to the bit.
+COMPILED_MEDIAN_MAX = 4000
+
+
 def _robust_scale(r: np.ndarray, floor: float) -> float:
     if r.size < 10:
         return floor
-    return max(1.4826 * float(np.median(np.abs(r - np.median(r)))), floor)
+    mad = _median_absolute_deviation(r) if r.size <= COMPILED_MEDIAN_MAX else np.median(np.abs(r - np.median(r)))
+    return max(1.4826 * float(mad), floor)
+
+
+@numba.njit(cache=True, nogil=True)
+def _median_absolute_deviation(r):
+    return np.median(np.abs(r - np.median(r)))
+
+
+def warm_up() -> None:
+    """Load the fit's compiled kernels from numba's cache (~0.4 s each, the first call in a process)."""
+    _robust_scale(np.zeros(16), 1.0)
+    neighbours.nearest_within(neighbours.radius_grid(np.zeros((1, 3)), 1.0), np.zeros((1, 3)), 1.0)
 
 
 def _jacobian(q: np.ndarray, n: np.ndarray) -> np.ndarray:
@@ -402,10 +419,11 @@ def refine(
                 if np.linalg.norm(cam - silhouette_from) > SILHOUETTE_REUSE_MM:
                     e, m, sil_idx = silhouette_edges(model, cam, leave_out_grazing=sharp)
                     silhouette_from = cam
-                    sil_tree = cKDTree(e) if len(e) else None
+                    # cells as wide as the widest gate serve every gate of the schedule
+                    sil_grid = neighbours.radius_grid(e, max(gates_mm)) if len(e) else None
                 if len(e):
                     b = transform_points(T_part_base, e_gate)
-                    dist, j = sil_tree.query(b, distance_upper_bound=gate)
+                    dist, j = neighbours.nearest_within(sil_grid, b, gate)
                     okc = np.isfinite(dist)
                     c_in = int(okc.sum())
                     if c_in >= 6:

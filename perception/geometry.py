@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Sequence
 
+import numba
 import numpy as np
 
 from perception.types import Camera, Generator, Plane
@@ -184,3 +186,60 @@ def canonical_pose(T: np.ndarray, symmetry_group: Sequence[np.ndarray], referenc
         if a < best_angle:
             best, best_angle = cand, a
     return best
+
+
+@numba.njit(cache=True, nogil=True)
+def hull_candidates(p: np.ndarray) -> np.ndarray:
+    """Mask of the 2D points not strictly inside the octagon of their extremes along x, y and the
+    two diagonals (Akl-Toussaint): every vertex of their convex hull is among them, and qhull over
+    the ~1 % of a footprint's points left takes a twentieth of the time it takes over all of them."""
+    n = len(p)
+    keep = np.ones(n, dtype=np.bool_)
+    if n == 0:
+        return keep
+    # extremes in the order of their directions' angles (-90, -45, 0, ... 225 deg): counterclockwise
+    # (the first of equal ones, as numpy's argmin and argmax)
+    at = np.zeros(8, dtype=np.int64)
+    for i in range(1, n):
+        x, y = p[i, 0], p[i, 1]
+        if y < p[at[0], 1]:
+            at[0] = i
+        if x - y > p[at[1], 0] - p[at[1], 1]:
+            at[1] = i
+        if x > p[at[2], 0]:
+            at[2] = i
+        if x + y > p[at[3], 0] + p[at[3], 1]:
+            at[3] = i
+        if y > p[at[4], 1]:
+            at[4] = i
+        if x - y < p[at[5], 0] - p[at[5], 1]:
+            at[5] = i
+        if x < p[at[6], 0]:
+            at[6] = i
+        if x + y < p[at[7], 0] + p[at[7], 1]:
+            at[7] = i
+    corners = np.empty((8, 2))
+    m = 0
+    for k in range(8):  # repeated corners dropped
+        c = p[at[k]]
+        if m == 0 or c[0] != corners[m - 1, 0] or c[1] != corners[m - 1, 1]:
+            corners[m] = c
+            m += 1
+    if m > 1 and corners[m - 1, 0] == corners[0, 0] and corners[m - 1, 1] == corners[0, 1]:
+        m -= 1
+    if m < 3:
+        return keep
+    # inside by a margin far above rounding: left of every edge by more than `margin` of its length
+    margin = 1e-9 * max(p[at[2], 0] - p[at[6], 0], p[at[4], 1] - p[at[0], 1])
+    edge = np.empty((m, 3))
+    for k in range(m):
+        ex, ey = corners[(k + 1) % m, 0] - corners[k, 0], corners[(k + 1) % m, 1] - corners[k, 1]
+        edge[k, 0], edge[k, 1], edge[k, 2] = ex, ey, margin * math.hypot(ex, ey)
+    for i in range(n):
+        x, y = p[i, 0], p[i, 1]
+        for k in range(m):
+            if edge[k, 0] * (y - corners[k, 1]) - edge[k, 1] * (x - corners[k, 0]) <= edge[k, 2]:
+                break  # on or outside an edge
+        else:
+            keep[i] = False
+    return keep

@@ -26,9 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
 
-from perception import closest, raster
+from perception import closest, neighbours, raster
 from perception.fine import outline_sides, silhouette_edges
 from perception.geometry import invert, plane_depth, plane_in_camera, project, transform_points
 from perception.models import closest_grid, mesh_scene, nearest_rest_facet
@@ -359,7 +358,7 @@ def silhouette_agreement(
     if len(e) == 0 or len(edges.points) == 0:
         return {"silhouette_error_mm": float("inf"), "silhouette_coverage": 0.0, "silhouette_matched": 0.0}
     b = transform_points(T_part_base, edges.points)
-    d, j = cKDTree(e).query(b, distance_upper_bound=gate_mm)
+    d, j = neighbours.nearest_within(neighbours.radius_grid(e, gate_mm), b, gate_mm)
     ok = np.isfinite(d)
     across = np.abs(np.einsum("ij,ij->i", m[j[ok]], b[ok] - e[j[ok]]))
     # coverage counts outer silhouette whose visible face is seen clearly (< 60 deg incidence):
@@ -380,7 +379,8 @@ def silhouette_agreement(
         z0 = float(np.median(outline_camera[:, 2]))
         seen_at = _ray_coordinates(transform_points(T_camera_part, b), z0)
         model_at = _ray_coordinates(outline_camera, z0)
-        d_back, _ = cKDTree(seen_at).query(model_at, distance_upper_bound=coverage_gate_mm)
+        d_back, _ = neighbours.nearest_within(neighbours.radius_grid(seen_at, coverage_gate_mm), model_at,
+                                              coverage_gate_mm)
         covered = np.isfinite(d_back)
     return {
         "silhouette_error_mm": float(1.4826 * np.median(across)) if ok.any() else float("inf"),

@@ -268,3 +268,14 @@ def test_a_fit_holding_little_of_the_surface_in_its_first_gate_is_abandoned_ther
             assert not single.abandoned
     assert outcomes == {True, False}, "precondition: starts on both sides of the limit"
 
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_robust_scale_is_numpys_median_absolute_deviation_to_the_bit(seed):
+    """Compiled below COMPILED_MEDIAN_MAX residuals, numpy's above: odd and even counts, ties, both sides."""
+    rng = np.random.default_rng(seed)
+    for n in [10, 11, 12, 13, 257, 1000, 1001, fine.COMPILED_MEDIAN_MAX, fine.COMPILED_MEDIAN_MAX + 1, 6001]:
+        r = rng.standard_cauchy(n) * rng.uniform(0.01, 3.0)
+        for residuals in (r, np.round(r, 1)):  # rounded: many equal values
+            expected = max(1.4826 * float(np.median(np.abs(residuals - np.median(residuals)))), 1e-9)
+            assert fine._robust_scale(residuals, 1e-9) == expected, n
+    assert fine._robust_scale(np.zeros(9), 0.05) == 0.05  # too few residuals: the floor

@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from perception_scenes import BLANK
+from scipy.spatial import ConvexHull
 
 from perception.geometry import (
     canonical_pose,
+    hull_candidates,
     invert,
     pose,
     pose_error,
@@ -66,3 +68,29 @@ def test_canonical_pose_is_an_equivalent_pose():
     C = canonical_pose(T, BLANK_GROUP, np.eye(4))
     assert pose_error(C, T, BLANK_GROUP) == pytest.approx((0.0, 0.0), abs=1e-9)
     assert pose_error(C, np.eye(4))[1] == pytest.approx(10.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_hull_candidates_keep_every_vertex_of_the_convex_hull_and_little_inside_it(seed):
+    """Random clouds (spread, flat, on a grid with ties and duplicates): every hull vertex qhull
+    finds is kept, the hull of what is kept is the same polygon, and the interior is dropped."""
+    rng = np.random.default_rng(seed)
+    kept_share = []
+    for trial in range(300):
+        p = rng.normal(size=(int(rng.integers(3, 3000)), 2)) * rng.uniform(0.01, 100.0, 2)
+        if trial % 3 == 0:
+            p = np.round(p, 0)  # points on a grid: ties among the extremes, duplicates
+        if trial % 5 == 0:
+            p = p @ np.array([[np.cos(0.7), np.sin(0.7)], [-np.sin(0.7), np.cos(0.7)]])
+        keep = hull_candidates(p)
+        try:
+            vertices = ConvexHull(p).vertices
+        except Exception:  # collinear: nothing is dropped
+            assert keep.all()
+            continue
+        assert keep[vertices].all(), trial
+        hull_all = {tuple(v) for v in p[vertices]}
+        hull_kept = {tuple(v) for v in p[keep][ConvexHull(p[keep]).vertices]}
+        assert hull_kept == hull_all, trial
+        kept_share.append(keep.mean())
+    assert np.median(kept_share) < 0.2, "precondition: most interior points dropped"
