@@ -486,9 +486,10 @@ def _verify(model, fit, T_base_camera, depth, camera, segment, params, plane=Non
 
 def _abandoned(model: PartModel, fit: fine.FineResult) -> verify.Verdict:
     """The rejection of a fit that ended its first gate explaining less of the segment's surface
-    than the recipe's min_fitness asks of the final pose. In 68 cluttered frames of the three
-    sensors no pose was accepted whose first gate held less than 0.86 of the surface, and 45 % of
-    the refinements of the starts that failed held less than 0.5."""
+    than the recipe's min_fitness asks of the final pose. In 60 cluttered frames of the three
+    sensors (seed 1: 16 structured light, 16 stereo, 12 time of flight; seed 2: 16 structured
+    light) no pose was accepted whose first gate held less than 0.86 of the surface, and 388 of the
+    786 refinements of starts that failed held less than 0.5."""
     share = fit.first_gate_share
     # (the benchmark counts rejections by the words before the number: "first-gate surface share")
     reason = (f"first-gate surface share {share:.2f} < {model.spec.min_fitness:.2f} (the recipe's min_fitness): "
