@@ -52,7 +52,7 @@ class FineResult:
     sigma_mm: np.ndarray  # (6,) 1-sigma of (rx, ry, rz [rad], tx, ty, tz [mm]) from the normal matrix
     converged: bool
     # share of the surface points within the first gate at its end, and whether the fit stopped
-    # there for holding fewer than refine's min_first_gate_share
+    # there for holding less than refine's min_first_gate_share
     first_gate_share: float = float("nan")
     abandoned: bool = False
 
