@@ -484,22 +484,33 @@ def _verify(model, fit, T_base_camera, depth, camera, segment, params, plane=Non
     )
 
 
+# A start's fit is abandoned when its first gate holds less of the segment's surface than this share
+# of the recipe's min_fitness. Not min_fitness itself: the two count different points (the fit's
+# front-facing matches within the gate; the fitness every segment point within the depth tolerance,
+# wider than the gate on time of flight), and two brackets touching in one time-of-flight segment
+# each verified at fitness 0.5 from starts whose first gate held 0.46-0.48 of the surface
+# (tests/perception/test_perception_sweep.py, the two touching brackets: at 1.0 one is lost to the
+# smeared fit).
+ABANDON_FITNESS_SHARE = 0.8
+
+
 def _abandoned(model: PartModel, fit: fine.FineResult) -> verify.Verdict:
-    """The rejection of a fit that ended its first gate explaining less of the segment's surface
-    than the recipe's min_fitness asks of the final pose. In 60 cluttered frames of the three
-    sensors (seed 1: 16 structured light, 16 stereo, 12 time of flight; seed 2: 16 structured
-    light) no pose was accepted whose first gate held less than 0.86 of the surface, and 388 of the
-    786 refinements of starts that failed held less than 0.5."""
+    """The rejection of a fit that ended its first gate explaining too little of the segment's
+    surface to reach the recipe's min_fitness (ABANDON_FITNESS_SHARE of it). In 60 cluttered frames
+    of the three sensors (seed 1: 16 structured light, 16 stereo, 12 time of flight; seed 2: 16
+    structured light) no pose of the normal path was accepted whose first gate held less than 0.86
+    of the surface, and 304 of the 786 refinements of starts that failed held less than 0.4."""
     share = fit.first_gate_share
+    limit = _fit_limits(model)["min_first_gate_share"]
     # (the benchmark counts rejections by the words before the number: "first-gate surface share")
-    reason = (f"first-gate surface share {share:.2f} < {model.spec.min_fitness:.2f} (the recipe's min_fitness): "
-              f"the start was abandoned unverified")
+    reason = (f"first-gate surface share {share:.2f} < {limit:.2f} ({ABANDON_FITNESS_SHARE} x the recipe's "
+              f"min_fitness): the start was abandoned unverified")
     return verify.Verdict(False, reason, {"first_gate_share": share})
 
 
 def _fit_limits(model: PartModel) -> dict:
     """What a start's fit must hold after its first gate to be refined further (fine.refine)."""
-    return {"min_first_gate_share": model.spec.min_fitness}
+    return {"min_first_gate_share": ABANDON_FITNESS_SHARE * model.spec.min_fitness}
 
 
 def _surroundings(

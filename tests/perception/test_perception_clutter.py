@@ -438,8 +438,8 @@ def test_the_fast_paths_start_is_not_refined_again_when_it_fails(holder, monkeyp
 
 @pytest.mark.parametrize(("profile", "seed", "index"), [("structured_light", 1, 2), ("stereo", 1, 6), ("tof", 1, 0)])
 def test_starts_abandoned_in_their_first_gate_change_no_segments_outcome(holder, monkeypatch, profile, seed, index):
-    """A start whose fit holds less of the segment's surface within its first gate than the
-    recipe's min_fitness is abandoned unverified. On every segment of a cluttered frame the part
+    """A start whose fit holds less of the segment's surface within its first gate than
+    ABANDON_FITNESS_SHARE of the recipe's min_fitness is abandoned unverified. On every segment of a cluttered frame the part
     found (or the rejection) is the one found when every start is refined and verified in full;
     the frames hold touching parts, fragments and distractors, where most starts fail."""
     scene = pb.make_scene(index, "clutter", holder, profile, seed=seed)
