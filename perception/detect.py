@@ -501,16 +501,21 @@ def _abandoned(model: PartModel, fit: fine.FineResult) -> verify.Verdict:
     structured light) no pose of the normal path was accepted whose first gate held less than 0.86
     of the surface, and 304 of the 786 refinements of starts that failed held less than 0.4."""
     share = fit.first_gate_share
-    limit = _fit_limits(model)["min_first_gate_share"]
+    limit = _min_first_gate_share(model)
     # (the benchmark counts rejections by the words before the number: "first-gate surface share")
     reason = (f"first-gate surface share {share:.2f} < {limit:.2f} ({ABANDON_FITNESS_SHARE} x the recipe's "
               f"min_fitness): the start was abandoned unverified")
     return verify.Verdict(False, reason, {"first_gate_share": share})
 
 
+def _min_first_gate_share(model: PartModel) -> float:
+    """What a start's fit must hold of the surface after its first gate to be refined further."""
+    return ABANDON_FITNESS_SHARE * model.spec.min_fitness
+
+
 def _fit_limits(model: PartModel) -> dict:
-    """What a start's fit must hold after its first gate to be refined further (fine.refine)."""
-    return {"min_first_gate_share": ABANDON_FITNESS_SHARE * model.spec.min_fitness}
+    """fine.refine's limits for a start's fit."""
+    return {"min_first_gate_share": _min_first_gate_share(model)}
 
 
 def _surroundings(

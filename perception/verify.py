@@ -127,7 +127,8 @@ def render_model(
     ray[:, 0] = (uu + u0 - camera.cx) / camera.fx
     ray[:, 1] = (vv + v0 - camera.cy) / camera.fy
     ray[:, 2] = 1.0
-    normals = (closest_grid(model).triangle_normals @ T_camera_part[:3, :3].T)[seen[hit]]  # (part frame)
+    # the model's triangle normals (part frame) turned into the camera frame, one per hit pixel
+    normals = (closest_grid(model).triangle_normals @ T_camera_part[:3, :3].T)[seen[hit]]
     cos_inc = np.zeros(shape)
     cos_inc[hit] = np.abs(np.einsum("ij,ij->i", normals, ray)) / np.linalg.norm(ray, axis=1)
     return Rendering(u0, v0, depth, cos_inc)

@@ -448,8 +448,9 @@ def test_starts_abandoned_in_their_first_gate_change_no_segments_outcome(holder,
     for s in seg.segments:
         args = (s, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS, seg.plane, seg.noise)
         best, cands, _ = D.match_segment(*args)
-        abandoned += sum(c.refinement is not None and c.refinement.abandoned for c in cands)
-        assert all(not c.verdict.accepted for c in cands if c.refinement is not None and c.refinement.abandoned)
+        given_up = [c for c in cands if c.refinement is not None and c.refinement.abandoned]
+        abandoned += len(given_up)
+        assert not any(c.verdict.accepted for c in given_up)
         with monkeypatch.context() as m:
             m.setattr(D, "_fit_limits", lambda model: {})
             full, _, _ = D.match_segment(*args)

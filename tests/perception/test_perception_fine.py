@@ -53,22 +53,29 @@ def test_a_bracket_on_its_side_next_to_neighbours_is_held_flat_by_the_belt(holde
     assert "accepted_wrong" not in with_prior.values()
 
 
+def _single_part_segment(holder, index: int, seed: int):
+    """A structured-light single-part bench scene's truth, model, segmentation and the part's segment."""
+    from perception.detect import segment_scene
+    from sim_drivers import perception_bench as pb
+
+    scene = pb.make_scene(index, "single", holder, "structured_light", seed)
+    truth = scene.parts[0]
+    seg = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT)
+    return truth, holder.by_name[truth.name], seg, max(seg.segments, key=lambda s: len(s.points))
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_wide_gates_stopping_early_leave_the_final_pose_where_running_them_out_does(holder, monkeypatch, seed):
     """The wider gates only bring a pose into the finest gate's basin: stopping them once a step
     moves the part by 1 % of the gate costs no more iterations and ends on the pose that running them to
     convergence gives (structured-light singles, starts 3 mm and 3 deg off the truth)."""
-    from perception.detect import FAST_GATES, segment_scene
+    from perception.detect import FAST_GATES
     from perception.geometry import pose_error
     from sim_drivers import perception_bench as pb
 
     rng = np.random.default_rng(seed)
     for index in range(2):  # a blank and a bracket
-        scene = pb.make_scene(index, "single", holder, "structured_light", seed)
-        truth = scene.parts[0]
-        model = holder.by_name[truth.name]
-        seg = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT)
-        segment = max(seg.segments, key=lambda s: len(s.points))
+        truth, model, seg, segment = _single_part_segment(holder, index, seed)
         # turned 3 deg about the vertical through the part and moved 3 mm along the belt (at 0.5 the
         # 4 mm gate stops short and the fit ends 1.6 mm off; at 0.05 it costs more iterations)
         centre = truth.T_base_object[:3, 3]
@@ -235,17 +242,13 @@ def test_a_fit_holding_little_of_the_surface_in_its_first_gate_is_abandoned_ther
     """With min_first_gate_share, a fit stops after the first of its gates exactly when it holds less
     than that share of the surface points within the gate; a fit that holds more runs on as it
     would without the limit, to the bit. Starts from on the part to a diameter off it."""
-    from perception.detect import FAST_GATES, segment_scene
+    from perception.detect import FAST_GATES
     from sim_drivers import perception_bench as pb
 
     rng = np.random.default_rng(seed)
     outcomes = set()
     for index in range(2):  # a blank and a bracket
-        scene = pb.make_scene(index, "single", holder, "structured_light", seed)
-        truth = scene.parts[0]
-        model = holder.by_name[truth.name]
-        seg = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT)
-        segment = max(seg.segments, key=lambda s: len(s.points))
+        truth, model, seg, segment = _single_part_segment(holder, index, seed)
         rest = {"belt": seg.plane, "rest_sigma_mm": pb.DETECT_PARAMS.rest_prior_sigma_mm}
         for offset in (3.0, 0.3 * model.diameter, 0.6 * model.diameter, 1.2 * model.diameter):
             direction = rng.normal(size=2)
