@@ -11,7 +11,8 @@ second differences, the reach of mixed pixels from the smear at tall steps. Veri
 with it: the depth tolerance is at least 3 sigma of the noise, the rmse limit at least 2.5 sigma of
 a segment point, and mixed pixels within the edge band of a rendered step are not see-through.
 The RANSAC fallback runs only for models whose yaw search explains the segment at all
-(DetectParams.ransac_min_yaw_score), and a segment no model's yaw search explains at all
+(DetectParams.ransac_min_yaw_score), and not at all on a frame whose depth noise makes FPFH's
+normals noise (DetectParams.ransac_max_noise_mm: time of flight); a segment no model's yaw search explains at all
 (DetectParams.min_footprint_f1) is rejected without refining anything (UNEXPLAINED): most
 distractors, and slivers of parts.
 """
@@ -606,7 +607,8 @@ def match_segment(
     yaw search's and RANSAC's.
     ransac (with coarse_strategy "auto"): RANSAC_FALLBACK tries RANSAC's hypotheses where no yaw
     hypothesis verifies; RANSAC_LATER leaves them to a later call with RANSAC_ONLY, which tries
-    only them (the frame matcher's last resort for a segment nothing else resolves).
+    only them (the frame matcher's last resort for a segment nothing else resolves). Neither
+    tries them on a frame too noisy for them (ransac_applies).
     """
     timer = _Timer()
     cam_pos = T_base_camera[:3, 3]
@@ -677,6 +679,10 @@ def match_segment(
                 return (told if told.verdict.accepted else None), [*candidates, *twins], timer.ms
         return None, candidates, timer.ms
 
+    if params.coarse_strategy == "auto" and not ransac_applies(params, noise):
+        if ransac == RANSAC_ONLY:
+            return None, [], timer.ms
+        ransac = RANSAC_LATER  # (and there is no later: the frame matcher queues no last resort)
     ransac_only = ransac == RANSAC_ONLY and params.coarse_strategy == "auto"
     top = max(((h, m) for m in models for h in yaw[m.name][:1]), key=lambda hm: hm[0].score, default=None)
     fast: Candidate | None = None
@@ -745,6 +751,11 @@ def match_segment(
         # on its side 3.7 mm along its length); it is never kept, the next best is tried instead
         log.info("fine refinement lost verification of a %s pose: %s", quick.model.name, final.verdict.reason)
     return None, candidates + finals, timer.ms
+
+
+def ransac_applies(params: DetectParams, noise: SensorNoise | None) -> bool:
+    """Are FPFH + RANSAC's hypotheses tried on a frame of this noise (DetectParams.ransac_max_noise_mm)?"""
+    return noise is None or noise.depth_mm <= params.ransac_max_noise_mm
 
 
 def _rejection(segment: SceneSegment, cands: list[Candidate], ms: dict) -> Rejection:
@@ -1036,7 +1047,8 @@ class _FrameMatcher:
             if recentred is not None:
                 return self._accept_or_wait(work, recentred, ms)
         self.rejected.append((segment, cands, ms))
-        if later == RANSAC_LATER and "oversize_mm" not in ms and "unexplained_f1" not in ms:
+        if (later == RANSAC_LATER and ransac_applies(self.params, self.seg.noise) and "oversize_mm" not in ms
+                and "unexplained_f1" not in ms):
             self.ransac_later.append(work)
         return []
 

@@ -113,6 +113,13 @@ class DetectParams:
     max_rest_tilt_deg: float = 0.5
     # the fine fit holds the rest facet's contact points on the belt with this 1-sigma (0: off)
     rest_prior_sigma_mm: float = 0.02
+    # FPFH + RANSAC's hypotheses (coarse_strategy "auto") are left out of a frame whose depth noise
+    # (1 sigma, as the frame shows it) is above this: FPFH describes the surface by its normals,
+    # and at time of flight's 1.5 mm those are noise. Measured there: of 135 hypotheses in 16
+    # cluttered frames (seed 2) 1 came within 10 mm and 10 deg of a part; left out, the benchmark's
+    # 50 cluttered frames of each of seeds 0-2 found the same parts, and seed 1 took 321-330 ms a
+    # part instead of 358-376 (p95 904-980 instead of 1094-1107). inf: always tried
+    ransac_max_noise_mm: float = 1.0
 
 
 @dataclass(frozen=True, eq=False)

@@ -407,6 +407,31 @@ def test_ransac_is_the_last_resort_of_a_part_nothing_else_finds(holder, monkeypa
     assert {r for _, r, ran in calls if ran} == {D.RANSAC_ONLY}
 
 
+@pytest.mark.parametrize("index", [0, 2])  # two blanks
+def test_ransac_is_left_out_of_a_frame_too_noisy_for_fpfh(holder, monkeypatch, index):
+    """Time of flight (1.5 mm of noise, above ransac_max_noise_mm): RANSAC's hypotheses are never
+    tried, not even as the last resort, though here they would find the part (the stand-in and
+    the placements off as above). Allowed at any noise, they do, from the last resort."""
+    scene = pb.make_scene(index, "single", holder, "tof", seed=0)
+    (truth,) = scene.parts
+    yaw = D.coarse.yaw_hypotheses
+    off = pose(rotation_about((0, 0, 1), np.radians(40.0)), (25.0, 0.0, 0.0))
+    near_truth = truth.T_base_object @ pose(rotation_about((0, 0, 1), np.radians(3.0)), (2.0, 1.0, 0.0))
+    monkeypatch.setattr(D.coarse, "yaw_hypotheses", lambda *a, **k: [
+        D.coarse.Hypothesis(off @ h.T_base_part, h.score, h.source) for h in yaw(*a, **k)])
+    monkeypatch.setattr(D.coarse, "ransac_hypotheses", lambda f, model, *a, **k: [
+        D.coarse.Hypothesis(near_truth if model.name == truth.name else np.eye(4), 0.5, "ransac")])
+    calls = _ransac_spy(monkeypatch)
+    result, _, outcome = bench_outcomes(scene, holder)
+    assert set(outcome.values()) == {"rejected"}, outcome
+    assert calls and not any(ran for *_, ran in calls)
+    assert not result.detections
+    calls.clear()
+    _, _, allowed = bench_outcomes(scene, holder, params=replace(pb.DETECT_PARAMS, ransac_max_noise_mm=np.inf))
+    assert set(allowed.values()) == {"success"}, allowed
+    assert {r for _, r, ran in calls if ran} == {D.RANSAC_ONLY}
+
+
 def test_the_fast_paths_start_is_not_refined_again_when_it_fails(holder, monkeypatch):
     """Where the fast path's pose of the best top-view placement fails verification, the other
     placements are tried, and its own candidate stands for that placement: no start is refined
@@ -436,7 +461,9 @@ def test_the_fast_paths_start_is_not_refined_again_when_it_fails(holder, monkeyp
     assert_every_part_found_and_nothing_else(scored, outcomes)
 
 
-@pytest.mark.parametrize(("profile", "seed", "index"), [("structured_light", 1, 2), ("stereo", 1, 6), ("tof", 1, 0)])
+# (time of flight scene 6, not 0: scene 0's starts abandoned were mostly RANSAC's, which time of
+# flight no longer tries)
+@pytest.mark.parametrize(("profile", "seed", "index"), [("structured_light", 1, 2), ("stereo", 1, 6), ("tof", 1, 6)])
 def test_starts_abandoned_in_their_first_gate_change_no_segments_outcome(holder, monkeypatch, profile, seed, index):
     """A start whose fit holds less of the segment's surface within its first gate than
     ABANDON_FITNESS_SHARE of the recipe's min_fitness is abandoned unverified. On every segment of a cluttered frame the part
