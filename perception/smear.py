@@ -19,8 +19,10 @@ window and no other pose (another start, a near-symmetric twin) explains it abou
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy import ndimage
 
@@ -184,34 +186,27 @@ class _Scene:
         """Where the model lies in a rendering of unblurred's."""
         return sharp != self.backdrop
 
-    def image_motion(self, predicted: np.ndarray, centre: np.ndarray, where: np.ndarray) -> np.ndarray:
-        """(3, N, 2): how the surface seen at the window pixels `where` (bool, window shape) moves
-        in the image (px) per mm of shift along each belt axis and per degree of turn about the
-        belt normal through `centre`. For the Gauss-Newton Jacobian only (the cost itself is
-        rendered exactly)."""
-        w, cam = self.window, self.camera
-        vv, uu = np.nonzero(where)
-        z = predicted[vv, uu]
-        x = (uu + w.u0 - cam.cx) / cam.fx * z
-        y = (vv + w.v0 - cam.cy) / cam.fy * z
-        X_cam = np.stack([x, y, z], axis=-1)
-        R_cb = self.T_camera_base[:3, :3]
+    def normal_equations(self, predicted, compared, centre, blur_column, r, w, pose_fixed: bool):
+        """The Gauss-Newton normal equations (H 4 x 4, g 4) of the residuals r = observed -
+        predicted at the `compared` pixels (in their row-major order), weights w, over (shift
+        along e1, e2 [mm], turn about the belt normal through `centre` [deg], blur width [px]).
+        The pose's columns are those of the prediction moved in the image by the motion of what
+        each pixel sees (per mm of shift, per degree of turn). They are taken only where the
+        prediction changes across the image (the part and its blur's reach; the belt elsewhere
+        is flat), on every JACOBIAN_STRIDE-th pixel of every JACOBIAN_STRIDE-th row (grid). The
+        blur width's column is given. (One compiled pass: as numpy, the motion, the gradient and
+        the products took a fifth of the fit.)"""
+        w_ = self.window
         e1, e2, up = self.axes
-        a = X_cam @ self.T_base_camera[:3, :3].T + self.T_base_camera[:3, 3] - centre
-        turn = np.empty_like(a)  # up x a, written out (np.cross costs several times more)
-        turn[:, 0] = up[1] * a[:, 2] - up[2] * a[:, 1]
-        turn[:, 1] = up[2] * a[:, 0] - up[0] * a[:, 2]
-        turn[:, 2] = up[0] * a[:, 1] - up[1] * a[:, 0]
-        turn *= np.radians(1.0)
-        # the shifts move every point alike (one camera-frame vector), the turn each its own
-        motions = [R_cb @ e1, R_cb @ e2, turn @ R_cb.T]
-        z2 = z**2
-        out = np.empty((3, len(z), 2))
-        for k, dX in enumerate(motions):
-            dX = np.atleast_2d(dX)
-            out[k, :, 0] = cam.fx * (dX[:, 0] * z - x * dX[:, 2]) / z2
-            out[k, :, 1] = cam.fy * (dX[:, 1] * z - y * dX[:, 2]) / z2
-        return out
+        R_cb = self.T_camera_base[:3, :3]
+        shifts = np.ascontiguousarray(np.stack([R_cb @ e1, R_cb @ e2]))
+        return _normal_equations(
+            np.ascontiguousarray(predicted), compared, self.grid, blur_column, r, w, bool(pose_fixed),
+            float(self.camera.fx), float(self.camera.fy), float(self.camera.cx - w_.u0), float(self.camera.cy - w_.v0),
+            np.ascontiguousarray(self.T_base_camera[:3, :3]), np.ascontiguousarray(self.T_base_camera[:3, 3]),
+            np.asarray(centre, dtype=np.float64), np.asarray(up, dtype=np.float64), np.ascontiguousarray(R_cb),
+            shifts,
+        )
 
     def compared(self, sharp: np.ndarray) -> np.ndarray:
         """The returns this part's prediction is compared with, the model as in `sharp`."""
@@ -220,6 +215,59 @@ class _Scene:
     @staticmethod
     def blurred(sharp: np.ndarray, sigma_px: float) -> np.ndarray:
         return ndimage.gaussian_filter(sharp, sigma_px, mode="nearest", truncate=2.0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _normal_equations(P, compared, sampled, blur_column, r, w, pose_fixed, fx, fy, cx, cy, R_bc, t_bc, centre, up,
+                      R_cb, shifts):
+    """_Scene.normal_equations: cx, cy in window pixels, `sampled` the pixels the pose's columns
+    are taken on. The prediction's image gradient as np.gradient's (central differences,
+    one-sided at the window's edges); the motion of the surface a pixel sees, from its point
+    back-projected at the predicted depth, through the camera's projection."""
+    h, wd = P.shape
+    H = np.zeros((4, 4))
+    g = np.zeros(4)
+    J = np.zeros(4)
+    row = 0
+    deg = math.pi / 180.0
+    for v in range(h):
+        for u in range(wd):
+            if not compared[v, u]:
+                continue
+            J[0] = J[1] = J[2] = 0.0
+            J[3] = blur_column[row]
+            if not pose_fixed and sampled[v, u]:
+                gu = (P[v, u + 1] - P[v, u - 1]) / 2.0 if 0 < u < wd - 1 else (P[v, 1] - P[v, 0] if u == 0 else P[v, u] - P[v, u - 1])
+                gv = (P[v + 1, u] - P[v - 1, u]) / 2.0 if 0 < v < h - 1 else (P[1, u] - P[0, u] if v == 0 else P[v, u] - P[v - 1, u])
+                if abs(gu) + abs(gv) > 1e-9:
+                    z = P[v, u]
+                    x = (u - cx) / fx * z
+                    y = (v - cy) / fy * z
+                    a0 = R_bc[0, 0] * x + R_bc[0, 1] * y + R_bc[0, 2] * z + t_bc[0] - centre[0]
+                    a1 = R_bc[1, 0] * x + R_bc[1, 1] * y + R_bc[1, 2] * z + t_bc[1] - centre[1]
+                    a2 = R_bc[2, 0] * x + R_bc[2, 1] * y + R_bc[2, 2] * z + t_bc[2] - centre[2]
+                    # up x a per degree, in the camera frame
+                    b0 = (up[1] * a2 - up[2] * a1) * deg
+                    b1 = (up[2] * a0 - up[0] * a2) * deg
+                    b2 = (up[0] * a1 - up[1] * a0) * deg
+                    z2 = z * z
+                    for k in range(3):  # r = O - P(u - motion)
+                        if k < 2:
+                            d0, d1, d2 = shifts[k, 0], shifts[k, 1], shifts[k, 2]
+                        else:
+                            d0 = R_cb[0, 0] * b0 + R_cb[0, 1] * b1 + R_cb[0, 2] * b2
+                            d1 = R_cb[1, 0] * b0 + R_cb[1, 1] * b1 + R_cb[1, 2] * b2
+                            d2 = R_cb[2, 0] * b0 + R_cb[2, 1] * b1 + R_cb[2, 2] * b2
+                        mu = fx * (d0 * z - x * d2) / z2
+                        mv = fy * (d1 * z - y * d2) / z2
+                        J[k] = gu * mu + gv * mv
+            wk = w[row]
+            for i in range(4):
+                g[i] -= J[i] * wk * r[row]
+                for j in range(4):
+                    H[i, j] += J[i] * wk * J[j]
+            row += 1
+    return H, g
 
 
 def _snapped(model: PartModel, T: np.ndarray, plane: Plane) -> np.ndarray:
@@ -276,31 +324,16 @@ def fit(
     scale = CAUCHY_SIGMAS * scene.noise_mm
     sharp = scene.unblurred(model, T0)
     compared = scene.compared(sharp)  # fixed through the fit, so costs compare
-    sampled = scene.grid[compared]  # per compared pixel: does it enter the pose's Jacobian
     predicted = scene.blurred(sharp, p[3])
     r = (scene.observed - predicted)[compared]
     cost = _cost(r, scale)
     damping = 1e-3
     for _ in range(iterations):
-        J = np.zeros((len(r), 4))  # the pose's columns on every JACOBIAN_STRIDE-th pixel only
-        if not pose_fixed:
-            gv, gu = np.gradient(predicted)
-            gu, gv = gu[compared], gv[compared]
-            # only where the prediction changes across the image does the pose move it (the part
-            # and its blur's reach; the belt elsewhere is flat)
-            moving = (np.abs(gu) + np.abs(gv) > 1e-9) & sampled
-            where = np.zeros_like(compared)
-            where[compared] = moving
-            e1, e2, _ = scene.axes
-            motion = scene.image_motion(predicted, centre + p[0] * e1 + p[1] * e2, where)
-            rows = np.flatnonzero(moving)  # (indexed once: the mask thrice was a sixth of the fit)
-            gu_m, gv_m = gu[rows], gv[rows]
-            for k in range(3):  # r = O - P(u - motion)
-                J[rows, k] = gu_m * motion[k, :, 0] + gv_m * motion[k, :, 1]
-        J[:, 3] = -(scene.blurred(sharp, p[3] + STEP_PX) - predicted)[compared] / STEP_PX
+        blur_column = -(scene.blurred(sharp, p[3] + STEP_PX) - predicted)[compared] / STEP_PX
         w = _cauchy_weights(r, scale)
-        H = J.T @ (J * w[:, None])
-        g = -J.T @ (w * r)
+        e1, e2, _ = scene.axes
+        H, g = scene.normal_equations(predicted, compared, centre + p[0] * e1 + p[1] * e2, blur_column, r, w,
+                                      pose_fixed)
         improved = False
         for attempt in range(4):
             delta = np.linalg.solve(H + damping * np.diag(np.diag(H) + 1e-9), g)

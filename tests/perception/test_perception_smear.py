@@ -447,3 +447,57 @@ def test_a_step_that_failed_is_not_rendered_again_unchanged(holder, monkeypatch,
     after, repeats = polished()
     assert repeats == 0
     assert all(e < 0.005 for e in pose_error(after.T_base_part, before.T_base_part, model.symmetry_group))
+
+
+def _normal_equations_in_numpy(scene, predicted, compared, centre, blur_column, r, w):
+    """_Scene.normal_equations as numpy would take it: the Jacobian whole, then J^T W J."""
+    cam, win = scene.camera, scene.window
+    gv, gu = np.gradient(predicted)
+    gu, gv = gu[compared], gv[compared]
+    moving = (np.abs(gu) + np.abs(gv) > 1e-9) & scene.grid[compared]
+    where = np.zeros_like(compared)
+    where[compared] = moving
+    vv, uu = np.nonzero(where)
+    z = predicted[vv, uu]
+    x = (uu + win.u0 - cam.cx) / cam.fx * z
+    y = (vv + win.v0 - cam.cy) / cam.fy * z
+    R_cb = scene.T_camera_base[:3, :3]
+    e1, e2, up = scene.axes
+    a = np.stack([x, y, z], axis=-1) @ scene.T_base_camera[:3, :3].T + scene.T_base_camera[:3, 3] - centre
+    motions = [R_cb @ e1, R_cb @ e2, np.radians(1.0) * np.cross(up, a) @ R_cb.T]
+    J = np.zeros((len(r), 4))
+    rows = np.flatnonzero(moving)
+    for k, dX in enumerate(motions):
+        dX = np.atleast_2d(dX)
+        du = cam.fx * (dX[:, 0] * z - x * dX[:, 2]) / z**2
+        dv = cam.fy * (dX[:, 1] * z - y * dX[:, 2]) / z**2
+        J[rows, k] = gu[rows] * du + gv[rows] * dv
+    J[:, 3] = blur_column
+    return J.T @ (J * w[:, None]), -J.T @ (w * r)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_compiled_normal_equations_are_numpys(holder, seed):
+    """The smeared fit's normal equations, compiled, agree with numpy's Jacobian taken whole, on a
+    lying bracket's window at poses on and off the part; with the pose fixed, only the blur width
+    has a column."""
+    scene_, frame, blocked = _lying_bracket(holder, seed)
+    model = holder.by_name[BRACKET]
+    sigma0 = smear.first_sigma_px(frame.edge_band_px)
+    for T in (scene_.T_base_part, _shifted(_turned(scene_.T_base_part, 2.0), 1.5, -1.0)):
+        s = smear._scene_for(model, T, frame, sigma0, blocked)
+        sharp = s.unblurred(model, T)
+        predicted = s.blurred(sharp, sigma0)
+        compared = s.compared(sharp)
+        r = (s.observed - predicted)[compared]
+        w = smear._cauchy_weights(r, smear.CAUCHY_SIGMAS * s.noise_mm)
+        blur_column = -(s.blurred(sharp, sigma0 + smear.STEP_PX) - predicted)[compared] / smear.STEP_PX
+        centre = transform_points(T, model.points.mean(axis=0)[None])[0]
+        H, g = s.normal_equations(predicted, compared, centre, blur_column, r, w, False)
+        H_ref, g_ref = _normal_equations_in_numpy(s, predicted, compared, centre, blur_column, r, w)
+        assert np.abs(H_ref[:3, :3]).max() > 0, "precondition: the pose moves the prediction"
+        np.testing.assert_allclose(H, H_ref, rtol=1e-9, atol=1e-9 * np.abs(H_ref).max())
+        np.testing.assert_allclose(g, g_ref, rtol=1e-9, atol=1e-9 * np.abs(g_ref).max())
+        H_fixed, g_fixed = s.normal_equations(predicted, compared, centre, blur_column, r, w, True)
+        assert not H_fixed[:3].any() and not H_fixed[:, :3].any() and not g_fixed[:3].any()
+        np.testing.assert_allclose(H_fixed[3, 3], H_ref[3, 3], rtol=1e-12)
