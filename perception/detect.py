@@ -1332,11 +1332,13 @@ def prepare_models(models: Sequence[PartModel]) -> None:
     """Build what matching would otherwise build on first use: each model's raycasting scene and
     its carving footprints (~1 s for the two demo parts, which the first cluttered frame paid),
     and the compiled silhouette test, rasteriser, median filter, yaw lookup, the fit's robust scale
-    and nearest-neighbour grid, and the footprint's hull candidates (numba: compiled once, then
-    loaded from its cache). This is model preparation, timed apart from the frames."""
+    and nearest-neighbour grid, the smeared fit's normal equations, and the footprint's hull
+    candidates (numba: compiled once, then loaded from its cache). This is model preparation,
+    timed apart from the frames."""
     preprocess.median_filter(np.zeros((4, 4)), 3)
     coarse.warm_up()
     fine.warm_up()
+    smear.warm_up()
     hull_candidates(np.zeros((3, 2)))
     for model in models:
         mesh_scene(model)

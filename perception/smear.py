@@ -270,6 +270,13 @@ def _normal_equations(P, compared, sampled, blur_column, r, w, pose_fixed, fx, f
     return H, g
 
 
+def warm_up() -> None:
+    """Load the fit's compiled normal equations from numba's cache (the first call in a process)."""
+    z = np.zeros((2, 2))
+    _normal_equations(np.ones((2, 2)), z > 0, z > 0, np.zeros(0), np.zeros(0), np.zeros(0), False, 1.0, 1.0, 0.0,
+                      0.0, np.eye(3), np.zeros(3), np.zeros(3), np.array([0.0, 0.0, 1.0]), np.eye(3), np.zeros((2, 3)))
+
+
 def _snapped(model: PartModel, T: np.ndarray, plane: Plane) -> np.ndarray:
     """The pose turned onto the rest face nearest to how it lies, and set down on the belt."""
     up = plane.normal / np.linalg.norm(plane.normal)
