@@ -12,9 +12,9 @@ with it: the depth tolerance is at least 3 sigma of the noise, the rmse limit at
 a segment point, and mixed pixels within the edge band of a rendered step are not see-through.
 The RANSAC fallback runs only for models whose yaw search explains the segment at all
 (DetectParams.ransac_min_yaw_score), and not at all on a frame whose depth noise makes FPFH's
-normals noise (DetectParams.ransac_max_noise_mm: time of flight); a segment no model's yaw search explains at all
-(DetectParams.min_footprint_f1) is rejected without refining anything (UNEXPLAINED): most
-distractors, and slivers of parts.
+normals noise (DetectParams.ransac_max_noise_mm: time of flight); a segment no model's yaw
+search explains at all (DetectParams.min_footprint_f1) is rejected without refining anything
+(UNEXPLAINED): most distractors, and slivers of parts.
 """
 
 from __future__ import annotations

@@ -152,6 +152,15 @@ class _Scene:
         e1 = np.cross(up, [0.0, 1.0, 0.0] if abs(up[0]) > 0.9 else [1.0, 0.0, 0.0])
         e1 /= np.linalg.norm(e1)
         self.axes = (e1, np.cross(up, e1), up)
+        # what normal_equations' compiled pass takes of the camera and the belt (fixed per window):
+        # the intrinsics (principal point in window pixels) and camera-to-base rotation and origin,
+        R_cb = np.ascontiguousarray(self.T_camera_base[:3, :3])
+        self._camera_terms = (float(camera.fx), float(camera.fy), float(camera.cx - window.u0),
+                              float(camera.cy - window.v0), np.ascontiguousarray(T_base_camera[:3, :3]),
+                              np.ascontiguousarray(T_base_camera[:3, 3]))
+        # and the belt normal, base-to-camera rotation and the two shifts' motion in the camera frame
+        shifts = np.ascontiguousarray(np.stack([R_cb @ e1, R_cb @ self.axes[1]]))
+        self._belt_terms = (np.asarray(up, dtype=np.float64), R_cb, shifts)
 
     def moved(self, T0: np.ndarray, centre: np.ndarray, p: np.ndarray) -> np.ndarray:
         """T0 shifted by (p[0], p[1]) mm across the belt and turned p[2] deg about its normal
@@ -196,17 +205,9 @@ class _Scene:
         is flat), on every JACOBIAN_STRIDE-th pixel of every JACOBIAN_STRIDE-th row (grid). The
         blur width's column is given. (One compiled pass: as numpy, the motion, the gradient and
         the products took a fifth of the fit.)"""
-        w_ = self.window
-        e1, e2, up = self.axes
-        R_cb = self.T_camera_base[:3, :3]
-        shifts = np.ascontiguousarray(np.stack([R_cb @ e1, R_cb @ e2]))
-        return _normal_equations(
-            np.ascontiguousarray(predicted), compared, self.grid, blur_column, r, w, bool(pose_fixed),
-            float(self.camera.fx), float(self.camera.fy), float(self.camera.cx - w_.u0), float(self.camera.cy - w_.v0),
-            np.ascontiguousarray(self.T_base_camera[:3, :3]), np.ascontiguousarray(self.T_base_camera[:3, 3]),
-            np.asarray(centre, dtype=np.float64), np.asarray(up, dtype=np.float64), np.ascontiguousarray(R_cb),
-            shifts,
-        )
+        return _normal_equations(np.ascontiguousarray(predicted), compared, self.grid, blur_column, r, w,
+                                 bool(pose_fixed), *self._camera_terms, np.asarray(centre, dtype=np.float64),
+                                 *self._belt_terms)
 
     def compared(self, sharp: np.ndarray) -> np.ndarray:
         """The returns this part's prediction is compared with, the model as in `sharp`."""

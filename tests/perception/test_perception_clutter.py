@@ -381,13 +381,11 @@ def test_ransac_is_not_run_on_a_cluster_of_touching_parts_the_cuts_resolve(holde
         assert on_pair and not any(ran for *_, ran in on_pair)
 
 
-@pytest.mark.parametrize("profile", ["structured_light", "stereo"])
-@pytest.mark.parametrize("index", [0, 2])  # two blanks
-def test_ransac_is_the_last_resort_of_a_part_nothing_else_finds(holder, monkeypatch, profile, index):
-    """The yaw search's placements all 25 mm and 40 deg off, so only RANSAC's hypotheses can find
-    the part. (A stand-in returns the true pose 2 mm and 3 deg off: on the demo parts FPFH + RANSAC
-    itself found no pose within 10 mm / 10 deg of 10 single parts, see the closing notes.)"""
-    scene = pb.make_scene(index, "single", holder, profile, seed=0)
+def _only_ransac_finds(scene, monkeypatch):
+    """The yaw search's placements of a single-part scene moved 25 mm and 40 deg off, and RANSAC's
+    hypotheses replaced by a stand-in 2 mm and 3 deg off the truth (on the demo parts FPFH + RANSAC
+    itself found no pose within 10 mm / 10 deg of 10 single parts, see the closing notes): only
+    RANSAC can find the part. Returns _ransac_spy's calls."""
     (truth,) = scene.parts
     yaw = D.coarse.yaw_hypotheses
     off = pose(rotation_about((0, 0, 1), np.radians(40.0)), (25.0, 0.0, 0.0))
@@ -396,7 +394,16 @@ def test_ransac_is_the_last_resort_of_a_part_nothing_else_finds(holder, monkeypa
         D.coarse.Hypothesis(off @ h.T_base_part, h.score, h.source) for h in yaw(*a, **k)])
     monkeypatch.setattr(D.coarse, "ransac_hypotheses", lambda f, model, *a, **k: [
         D.coarse.Hypothesis(near_truth if model.name == truth.name else np.eye(4), 0.5, "ransac")])
-    calls = _ransac_spy(monkeypatch)
+    return _ransac_spy(monkeypatch)
+
+
+@pytest.mark.parametrize("profile", ["structured_light", "stereo"])
+@pytest.mark.parametrize("index", [0, 2])  # two blanks
+def test_ransac_is_the_last_resort_of_a_part_nothing_else_finds(holder, monkeypatch, profile, index):
+    """Only RANSAC's hypotheses can find the part (_only_ransac_finds): they do, once everything
+    else has rejected its segment."""
+    scene = pb.make_scene(index, "single", holder, profile, seed=0)
+    calls = _only_ransac_finds(scene, monkeypatch)
     without = bench_outcomes(scene, holder, params=replace(pb.DETECT_PARAMS, ransac_min_yaw_score=1.01))[2]
     assert set(without.values()) == {"rejected"}, "precondition: without RANSAC the part is not found"
     calls.clear()
@@ -410,18 +417,10 @@ def test_ransac_is_the_last_resort_of_a_part_nothing_else_finds(holder, monkeypa
 @pytest.mark.parametrize("index", [0, 2])  # two blanks
 def test_ransac_is_left_out_of_a_frame_too_noisy_for_fpfh(holder, monkeypatch, index):
     """Time of flight (1.5 mm of noise, above ransac_max_noise_mm): RANSAC's hypotheses are never
-    tried, not even as the last resort, though here they would find the part (the stand-in and
-    the placements off as above). Allowed at any noise, they do, from the last resort."""
+    tried, not even as the last resort, though here they would find the part (_only_ransac_finds).
+    Allowed at any noise, they do, from the last resort."""
     scene = pb.make_scene(index, "single", holder, "tof", seed=0)
-    (truth,) = scene.parts
-    yaw = D.coarse.yaw_hypotheses
-    off = pose(rotation_about((0, 0, 1), np.radians(40.0)), (25.0, 0.0, 0.0))
-    near_truth = truth.T_base_object @ pose(rotation_about((0, 0, 1), np.radians(3.0)), (2.0, 1.0, 0.0))
-    monkeypatch.setattr(D.coarse, "yaw_hypotheses", lambda *a, **k: [
-        D.coarse.Hypothesis(off @ h.T_base_part, h.score, h.source) for h in yaw(*a, **k)])
-    monkeypatch.setattr(D.coarse, "ransac_hypotheses", lambda f, model, *a, **k: [
-        D.coarse.Hypothesis(near_truth if model.name == truth.name else np.eye(4), 0.5, "ransac")])
-    calls = _ransac_spy(monkeypatch)
+    calls = _only_ransac_finds(scene, monkeypatch)
     result, _, outcome = bench_outcomes(scene, holder)
     assert set(outcome.values()) == {"rejected"}, outcome
     assert calls and not any(ran for *_, ran in calls)
