@@ -235,7 +235,7 @@ def segment_scene(
         pk = pix[pixel_label == k]
         parts = [pk]
         if _footprint_extent(centroids[c], plane) > max_extent_mm:
-            parts = _split_oversize(pk, cam_depth, camera, T_base_camera, plane, params, max_extent_mm, noisy)
+            parts = _split_oversize(pk, cam_depth, camera, T_base_camera, plane, params, max_extent_mm)
             parts = [q for part in parts for q in _carve_oversize(part, cam_depth, camera, T_base_camera, plane,
                                                                   models, max_extent_mm)]
         for j, part in enumerate(parts):
@@ -343,11 +343,6 @@ def _pixel_points(depth: np.ndarray, camera: Camera, T_base_camera: np.ndarray, 
 
 
 SPLIT_ERODE_PX = (1, 2, 3)  # ever deeper cuts while a piece is still larger than any model
-# Time of flight drops 2.4-3.6 % of a piece's returns in specks (stereo 0.5-1.2 %, structured light
-# 0.1-0.3 %): a 2 px erosion grows each into 13 pixels, a 3 px one into 25, and the cuts follow the
-# dropouts across a part (a blank beside a distractor came apart into 9 pieces, matched for 10 s).
-# On a noisy sensor specks of up to SPECK_PX are filled before the cuts deeper than 1 px.
-SPECK_PX = 4
 
 
 def _carve_oversize(pixels, depth, camera, T_base_camera, plane, models, max_extent_mm) -> list[np.ndarray]:
@@ -364,14 +359,13 @@ def _carve_oversize(pixels, depth, camera, T_base_camera, plane, models, max_ext
     return carve.carve(pixels, points, plane, models, extent, max_extent_mm)
 
 
-def _split_oversize(pixels, depth, camera, T_base_camera, plane, params, max_extent_mm, noisy) -> list[np.ndarray]:
+def _split_oversize(pixels, depth, camera, T_base_camera, plane, params, max_extent_mm) -> list[np.ndarray]:
     """Touching parts: split in the image, cutting deeper only the pieces still too large."""
     todo, done = [pixels], []
     for erode in SPLIT_ERODE_PX:
         nxt = []
-        specks = SPECK_PX if noisy and erode > 1 else 0
         for pk in todo:
-            for piece in preprocess.split_touching(pk, depth.shape, erode, params.min_cluster_points, specks):
+            for piece in preprocess.split_touching(pk, depth.shape, erode, params.min_cluster_points):
                 pts = _pixel_points(depth, camera, T_base_camera, piece[:: max(1, len(piece) // 3000)])
                 (nxt if _footprint_extent(pts, plane) > max_extent_mm else done).append(piece)
         todo = nxt

@@ -579,28 +579,12 @@ def _window_medians(padded, size, ys, xs, network, wires):
     return out
 
 
-def _specks(mask: np.ndarray, max_speck_px: int) -> np.ndarray:
-    """The enclosed specks of background of at most max_speck_px pixels in a mask."""
-    holes = ndimage.binary_fill_holes(mask) & ~mask
-    labels, n = ndimage.label(holes)
-    if n == 0:
-        return holes
-    sizes = np.bincount(labels.ravel())
-    small = sizes <= max_speck_px
-    small[0] = False
-    return small[labels]
-
-
-def split_touching(pixels: np.ndarray, shape: tuple[int, int], erode_px: int = 1, min_pixels: int = 200,
-                   fill_specks_px: int = 0) -> list[np.ndarray]:
+def split_touching(pixels: np.ndarray, shape: tuple[int, int], erode_px: int = 1, min_pixels: int = 200) -> list[np.ndarray]:
     """Split the pixels of one cluster into parts that only touch: image components after an
     erosion of `erode_px` (the belt seen through a sub-millimetre gap between two touching parts
     leaves a dotted line of background; the erosion cuts the single-pixel bridges along it).
     Every pixel then goes to the nearest component. Returns flat pixel index arrays, largest first;
     one array (the input) when nothing splits.
-
-    fill_specks_px: enclosed specks of background up to this size are filled before the erosion
-    (a noisy sensor's dropouts, which a deeper erosion grows into cuts across a part).
     """
     pixels = pixels[pixels >= 0]
     if len(pixels) == 0:
@@ -610,12 +594,10 @@ def split_touching(pixels: np.ndarray, shape: tuple[int, int], erode_px: int = 1
     v0, u0 = int(v.min()), int(u.min())
     mask = np.zeros((int(v.max()) - v0 + 1 + 2, int(u.max()) - u0 + 1 + 2), dtype=bool)
     mask[v - v0 + 1, u - u0 + 1] = True
-    # no closing: it would fill the one-pixel gap lines; isolated dropouts do not cut a part at 1 px
+    # no closing: it would fill the one-pixel gap lines; isolated dropouts do not cut a part anyway
     core = mask
-    if fill_specks_px > 0:
-        core = mask | _specks(mask, fill_specks_px)
     if erode_px > 0:  # (scipy erodes to nothing for iterations=0)
-        core = ndimage.binary_erosion(core, structure=ndimage.generate_binary_structure(2, 1), iterations=erode_px)
+        core = ndimage.binary_erosion(mask, structure=ndimage.generate_binary_structure(2, 1), iterations=erode_px)
     labels, n = ndimage.label(core, structure=ndimage.generate_binary_structure(2, 1))
     if n <= 1:
         return [pixels]

@@ -486,33 +486,3 @@ def test_starts_abandoned_in_their_first_gate_change_no_segments_outcome(holder,
             dt, dr = pose_error(best.T_base_part, full.T_base_part, best.model.symmetry_group)
             assert dt < 0.01 and dr < 0.01, (s.index, dt, dr)
     assert abandoned >= 3, "precondition: starts abandoned in the frame"
-
-
-def test_a_blank_speckled_by_dropouts_is_not_cut_into_fragments(holder, monkeypatch):
-    """Time of flight drops ~3 % of a 5 mm blank's returns in specks. A blank touching a distractor
-    makes too large a cluster, cut at ever deeper erosions: at 2 and 3 px the grown specks cut the
-    blank into 9 pieces (each then matched, cut, joined and fitted through the smear on its own:
-    10 s of the frame). With the specks filled before those cuts it stays (nearly all) one
-    segment, and every part of the frame is found."""
-    scene = pb.make_scene(3, "clutter", holder, "tof", seed=2)
-    params = replace(pb.DETECT_PARAMS, seed=2)  # the benchmark's belt sample for this seed
-    largest = max(m.diameter for m in holder.models)
-
-    def pieces_of_the_blank():
-        seg = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, params, pb.BELT,
-                            OVERSIZE_RATIO * largest, holder.models)
-        counts = (_parts_in(s, scene)[blank] for s in seg.segments)
-        return sorted((n for n in counts if n >= 500), reverse=True)
-
-    blank = next(t.object_id for t in scene.parts if t.name == "blank_100x100x5"
-                 and np.linalg.norm(t.T_base_object[:2, 3] - [382.4, -38.9]) < 1.0)
-    with monkeypatch.context() as m:
-        m.setattr(D, "SPECK_PX", 0)
-        fragmented = pieces_of_the_blank()
-    assert len(fragmented) >= 5, f"precondition: the blank is cut into fragments {fragmented}"
-    whole = pieces_of_the_blank()
-    assert whole[0] >= 0.95 * sum(whole), whole
-    result = detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, params,
-                    expected_plane=pb.BELT)
-    per_part = pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections], holder)["per_part"]
-    assert [o for _, o, *_ in per_part] == ["success"] * len(scene.parts), per_part

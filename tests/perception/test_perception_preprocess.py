@@ -247,34 +247,3 @@ def test_a_plane_refit_on_two_sigma_of_its_band_levels_a_tilted_start(seed):
     assert tilt_deg < 0.02 and height < 0.05
     held, _ = error(preprocess.refine_plane(belt, start, 1.5, band_sigmas=1.0, passes=1))
     assert held > 0.05
-
-
-def _speckled_plates(seed: int, dropout: float):
-    """Two 60 x 60 px plates side by side, separated by a one-pixel gap bridged by three rows in
-    every eight (only an erosion of 2 cuts those bridges), each plate with a bolt hole and its
-    returns dropped at random at `dropout`."""
-    h, w = 80, 140
-    mask = np.zeros((h, w), dtype=bool)
-    mask[10:70, 10:70] = mask[10:70, 71:131] = True
-    for row in range(10, 70, 8):
-        mask[row:row + 3, 70] = True
-    mask[36:44, 36:44] = mask[36:44, 97:105] = False  # bolt holes: 64 px, not specks
-    rng = np.random.default_rng(seed)
-    mask &= rng.random(mask.shape) >= dropout
-    return mask, (h, w)
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_a_deep_cut_with_the_specks_filled_follows_the_gap_not_the_dropouts(seed):
-    """At 5 % dropout an erosion of 2 grows the specks into cuts across the plates; with the
-    specks filled it cuts only the gap's bridges: two pieces, each one plate, every pixel kept."""
-    mask, shape = _speckled_plates(seed, 0.05)
-    pixels = np.flatnonzero(mask.ravel())
-    assert len(preprocess.split_touching(pixels, shape, erode_px=1, min_pixels=50)) == 1, "precondition: bridged"
-    assert len(preprocess.split_touching(pixels, shape, erode_px=2, min_pixels=50)) > 2, "precondition: fragments"
-    pieces = preprocess.split_touching(pixels, shape, erode_px=2, min_pixels=50, fill_specks_px=4)
-    assert len(pieces) == 2
-    assert sum(len(p) for p in pieces) == len(pixels)
-    for piece in pieces:  # each one plate (a pixel by the gap, its neighbours dropped, may go either way)
-        left = np.count_nonzero(piece % shape[1] < 70)
-        assert max(left, len(piece) - left) >= 0.99 * len(piece)

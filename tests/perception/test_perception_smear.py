@@ -266,13 +266,10 @@ def test_a_fit_carved_out_on_a_distractor_must_explain_its_piece(holder):
     explained, the carve's own silhouette) while explaining 0.18 of the piece's pixels: without
     the fitness of the piece it is accepted where there is no part (the precondition). With it,
     no bracket is accepted there and every part is found. (The segment is now trimmed of a part
-    found since before it gets that far, so the trim is left out to reach the carve; and the
-    cluster is cut as it was before dropout specks were filled for the deeper cuts: with them
-    filled, no segment of this frame reaches a carve the guard decides.)"""
+    found since before it gets that far, so the trim is left out to reach the carve.)"""
     scene = pb.make_scene(38, "clutter", holder, "tof", 0)
     with pytest.MonkeyPatch.context() as untrimmed:
         untrimmed.setattr(D._FrameMatcher, "_trimmed", lambda self, work: None)
-        untrimmed.setattr(D, "SPECK_PX", 0)
         with pytest.MonkeyPatch.context() as unguarded_mp:
             unguarded_mp.setattr(D, "_explains_its_piece", lambda found: True)
             _, unguarded, _ = bench_outcomes(scene, holder)
