@@ -129,8 +129,9 @@ def _best_placement(
     """The placement that explains the most cells (at least MIN_SCORE of its footprint); of a
     footprint's tied offsets the middle one, of tied footprints the first.
 
-    spectra: per batch, the footprints that fit this raster's shape and their kernels' spectra;
-    one carve() keeps it across its repeats (the raster's shape does not change there).
+    spectra: per batch, the footprints that fit this raster's shape, their kernels' spectra and
+    where each lies wholly inside the raster; one carve() keeps it across its repeats (the
+    raster's shape does not change there).
     """
     spectra = {} if spectra is None else spectra
     best = None
@@ -139,21 +140,38 @@ def _best_placement(
     for model in models:
         for batch in _batches(model):
             if id(batch) not in spectra:
-                fits = [k for k, fp in enumerate(batch.footprints) if fp.solid.shape[0] <= h and fp.solid.shape[1] <= w]
-                spectra[id(batch)] = (fits, _kernel_spectra(batch.kernels[fits], (h, w)) if fits else None)
-            fits, kernel_spectra = spectra[id(batch)]
+                spectra[id(batch)] = _fitting(batch, (h, w))
+            fits, kernel_spectra, inside = spectra[id(batch)]
             if not fits:
                 continue
-            explained = _explained(spectrum, (h, w), kernel_spectra)
-            for e, k in zip(explained, fits, strict=True):
-                fp = batch.footprints[k]
-                valid = e[: h - fp.solid.shape[0] + 1, : w - fp.solid.shape[1] + 1]  # footprint wholly inside
-                i, j = _middle_of_best(valid)
-                value = float(valid[i, j])
-                score = value / fp.cells
-                if score >= MIN_SCORE and (best is None or value > best.explained):
-                    best = _Placement(value, score, fp, (int(i), int(j)))
+            # every footprint's best count at once; the offsets only for the one chosen
+            explained = np.where(inside, _explained(spectrum, (h, w), kernel_spectra), -np.inf)
+            most = explained.reshape(len(fits), -1).max(axis=1)
+            cells = np.array([batch.footprints[k].cells for k in fits])
+            eligible = np.flatnonzero(most >= MIN_SCORE * cells)
+            if not len(eligible):
+                continue
+            e = eligible[np.argmax(most[eligible])]  # of tied footprints the first
+            if best is not None and most[e] <= best.explained:
+                continue
+            fp = batch.footprints[fits[e]]
+            i, j = _middle_of_best(explained[e, : h - fp.solid.shape[0] + 1, : w - fp.solid.shape[1] + 1])
+            best = _Placement(float(most[e]), float(most[e]) / fp.cells, fp, (i, j))
     return best
+
+
+def _fitting(batch: _Batch, shape: tuple[int, int]) -> tuple[list[int], np.ndarray | None, np.ndarray | None]:
+    """The footprints of a batch that fit a raster of this shape, their kernels' spectra at it, and
+    (footprints, H, W) where each footprint's cell (0, 0) can go with the footprint wholly inside."""
+    h, w = shape
+    fits = [k for k, fp in enumerate(batch.footprints) if fp.solid.shape[0] <= h and fp.solid.shape[1] <= w]
+    if not fits:
+        return fits, None, None
+    inside = np.zeros((len(fits), h, w), dtype=bool)
+    for n, k in enumerate(fits):
+        a, b = batch.footprints[k].solid.shape
+        inside[n, : h - a + 1, : w - b + 1] = True
+    return fits, _kernel_spectra(batch.kernels[fits], shape), inside
 
 
 def carve(
