@@ -538,6 +538,7 @@ AMBIGUITY_MARGIN = 0.01  # quality a pose must beat its near-symmetric twin by t
 # and this slack is refined to the end. Measured over 126 twins (three sensors, single and clutter
 # scenes of the chamfered plate): 3 iterations reach the 10-iteration quality within 0.003.
 TWIN_SCREEN_ITERATIONS = 3
+VIEW_TWIN_MARGIN = 0.05  # quality the half turn a camera sees alike must beat the pose by to replace it
 TWIN_SCREEN_SLACK = 0.02
 AMBIGUOUS = verify.AMBIGUOUS
 
@@ -560,22 +561,48 @@ def _disambiguate(best, segment, depth, camera, T_base_camera, params, plane, no
         v = _verify(best.model, r, T_base_camera, depth, camera, segment, params, plane, noise, blocked)
         return Candidate(best.model, r.T_base_part, v, "near-symmetry", r)
 
-    for S in near_symmetries(best.model):
-        twin = twin_of(best.T_base_part @ S, TWIN_SCREEN_ITERATIONS)
+    def seen_alike(T: np.ndarray) -> np.ndarray | None:
+        turned = verify.half_turned_on_belt(best.model, T, plane)
+        if coarse.same_pose(turned, T, best.model.symmetry_group, SAME_POSE_MM, SAME_POSE_DEG):
+            return None  # a declared symmetry: the same pose
+        tolerance = frame_limits(params, noise).tolerance_mm
+        return turned if verify.rendered_alike(best.model, T, turned, camera, T_base_camera, tolerance) else None
+
+    def as_it_lies(T: np.ndarray) -> Candidate:
+        v = _verify(best.model, T, T_base_camera, depth, camera, segment, params, plane, noise, blocked)
+        return Candidate(best.model, T, v, "near-symmetry")
+
+    # each twin from the pose as it stands then (a twin that replaced it is turned in its stead)
+    makers = [lambda T, S=S: T @ S for S in near_symmetries(best.model)] + [seen_alike]
+    for make in makers:
+        start = make(best.T_base_part)
+        if start is None:
+            continue
+        twin = twin_of(start, TWIN_SCREEN_ITERATIONS)
         if twin is not None and twin.quality >= best.quality - AMBIGUITY_MARGIN - TWIN_SCREEN_SLACK:
             twin = twin_of(twin.T_base_part, 10)  # a close call: refined to the end
+        if make is seen_alike:
+            # the half turn is judged where it lies too: on time of flight a stepped block's refit
+            # from its true pose (0.26 mm off) ran away (quality -0.27), while the truth, as it
+            # lay, verified as well as the half-turned pose accepted (0.930 against 0.932)
+            unrefined = as_it_lies(start)
+            twin = unrefined if twin is None or unrefined.quality > twin.quality else twin
         if twin is None:
             continue
         twins.append(twin)
         if twin.quality < best.quality - AMBIGUITY_MARGIN:
             continue  # the data tell them apart
-        if twin.verdict.accepted and twin.quality > best.quality + AMBIGUITY_MARGIN:
+        # a half turn the camera sees alike replaces the pose only when the data prefer it by far: a
+        # stepped block on time of flight was accepted half turned at 0.927 against the truth's 0.916
+        margin = VIEW_TWIN_MARGIN if make is seen_alike else AMBIGUITY_MARGIN
+        if twin.verdict.accepted and twin.quality > best.quality + margin:
             best = twin  # its twins are checked in turn below (a group: the loop sees them all)
             continue
         # a twin the depth explains as well is a rival even when a limit rejects it: a chamfered
         # plate flipped on time of flight was accepted because its true twin (quality 0.94 against
         # 0.93) missed the outline limit by a hundredth of a millimetre
-        reason = (f"{AMBIGUOUS}: turned by a near-symmetry the pose explains the scene as well (quality "
+        turn = "half turned on the belt" if make is seen_alike else "turned by a near-symmetry"
+        reason = (f"{AMBIGUOUS}: {turn} the pose explains the scene as well (quality "
                   f"{twin.quality:.3f} vs {best.quality:.3f}); the feature that tells them apart is not seen")
         ambiguous = verify.Verdict(False, reason, dict(best.verdict.scores), best.verdict.rendering)
         return Candidate(best.model, best.T_base_part, ambiguous, best.source, best.refinement), twins
@@ -1395,8 +1422,9 @@ def verify_known_pose(
     """Would a known pose (a ground truth) pass verification on the segment holding most of these
     pixels? For benchmarks: a part rejected although its true pose passes is the pipeline's miss;
     one whose true pose fails too is a part the data do not support (every thin face a mixed pixel).
-    A near-symmetric part's true pose that passes is then told from its twins as a found pose is:
-    the verdict's reason starts with AMBIGUOUS when a twin explains the data as well."""
+    A true pose that passes is then told from its twins as a found pose is (_disambiguate: a
+    near-symmetric part's, and the half turn on the belt where the camera sees it alike): the
+    verdict's reason starts with AMBIGUOUS when a twin explains the data as well."""
     pixels = np.asarray(pixels)
     if not seg.segments or not len(pixels):
         return verify.Verdict(False, "no segment", {})
@@ -1409,12 +1437,12 @@ def verify_known_pose(
         # as detection does after the normal path: judged through the sensor's smear
         smeared = smear.known_pose(model, T_base_part, frame, blocked, segment.pixels)
         return verdict if smeared is None else smeared
-    if not verdict.accepted or not near_symmetries(model):
+    if not verdict.accepted:
         return verdict
     truth = Candidate(model, T_base_part, verdict, "truth")
     told, _ = _disambiguate(truth, segment, depth, camera, T_base_camera, params, seg.plane, seg.noise, blocked)
     if told.T_base_part is not T_base_part:
-        return verify.Verdict(False, "a near-symmetric twin explains the data better than the true pose",
+        return verify.Verdict(False, "a twin explains the data better than the true pose",
                               dict(told.verdict.scores))
     return told.verdict
 

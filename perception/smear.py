@@ -37,7 +37,14 @@ from perception.geometry import (
 from perception.models import near_symmetries, nearest_rest_facet, rest_facet_normals
 from perception.preprocess import grown
 from perception.types import Camera, PartModel, Plane
-from perception.verify import AMBIGUOUS, Verdict, render_model, render_window
+from perception.verify import (
+    AMBIGUOUS,
+    Verdict,
+    half_turned_on_belt,
+    render_model,
+    render_window,
+    rendered_alike,
+)
 
 # The smear's 20-80 % rise spans 1.683 sigma of a Gaussian (2 x 0.8416): the edge band measured
 # at tall steps (preprocess.estimate_edge_band_px, one pixel plus that rise) gives the first sigma.
@@ -534,7 +541,28 @@ def _scene_for(model: PartModel, T: np.ndarray, frame: Frame, sigma0: float, blo
 
 
 def _twins(model: PartModel, f: SmearFit, scene: _Scene, sigma0: float) -> list[tuple[PartModel, SmearFit]]:
-    return [(model, fit(model, f.T_base_part @ S, scene, sigma0)) for S in near_symmetries(model)]
+    """The fit's near-symmetric twins and, where the camera sees it alike, its half turn on the belt
+    (verify.half_turned_on_belt), each fitted in full: a twin that explains the returns as well
+    makes the fit ambiguous (_judged)."""
+    twins = [(model, fit(model, f.T_base_part @ S, scene, sigma0)) for S in near_symmetries(model)]
+    turned = half_turned_on_belt(model, f.T_base_part, scene.plane)
+    if not same_pose(turned, f.T_base_part, model.symmetry_group, SAME_POSE_MM, SAME_POSE_DEG) and rendered_alike(
+            model, f.T_base_part, turned, scene.camera, scene.T_base_camera, CAUCHY_SIGMAS * scene.noise_mm):
+        # judged where it lies too (only the blur fitted), as detect's half turn is: a refit from it
+        # can run away where the turned pose, as it lies, explains the returns as well;
+        twin = _fitted_both_ways(model, turned, scene, sigma0)
+        # and the turn back from the twin's own fit: a poor fit of the part (0.70 of the returns
+        # explained) had its half turn fitted well (0.98), and the part itself, half turned from
+        # there, explained the returns as well
+        back = _fitted_both_ways(model, half_turned_on_belt(model, twin.T_base_part, scene.plane), scene, sigma0)
+        twins += [(model, twin), (model, back)]
+    return twins
+
+
+def _fitted_both_ways(model: PartModel, T: np.ndarray, scene: _Scene, sigma0: float) -> SmearFit:
+    """The better of the fit from T and of T as it lies (only the blur fitted)."""
+    fits = (fit(model, T, scene, sigma0), fit(model, T, scene, sigma0, pose_fixed=True))
+    return max(fits, key=lambda g: g.scores["smear_inlier_ratio"])
 
 
 def _judged(fits, frame: Frame, segment_pixels) -> Outcome | None:

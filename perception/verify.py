@@ -26,10 +26,19 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import ConvexHull
 
 from perception import closest, neighbours, raster
+from perception.coarse import plane_frame
 from perception.fine import outline_sides, silhouette_edges
-from perception.geometry import invert, plane_depth, plane_in_camera, project, transform_points
+from perception.geometry import (
+    invert,
+    plane_depth,
+    plane_in_camera,
+    project,
+    rotation_about,
+    transform_points,
+)
 from perception.models import closest_grid, mesh_scene, nearest_rest_facet
 from perception.preprocess import grown
 from perception.types import Camera, EdgeObservations, ModelSpec, PartModel, Plane
@@ -544,3 +553,49 @@ def rest_tilt(model: PartModel, T_base_part: np.ndarray, plane: Plane) -> float:
     down = -(T_base_part[:3, :3].T @ plane.normal)  # the belt's downward normal, part frame
     _, cos = nearest_rest_facet(model, down)
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+# Seen from above, a part can show the same surface half turned about the belt normal without
+# being near-symmetric: the stepped block (a 70 x 45 x 15 mm slab with a 20 mm step at one end)
+# standing on its step shows a flat 70 x 45 rectangle either way, the overhang or the step beneath
+# it. The half turn through the centre of its footprint is tried as a twin where its rendering
+# agrees with the pose's over all but VIEW_TWIN_DIFFERS of their pixels (within the depth
+# tolerance); one that differs more the verification tells apart anyway.
+VIEW_TWIN_DIFFERS = 0.1
+
+
+def half_turned_on_belt(model: PartModel, T_base_part: np.ndarray, plane: Plane) -> np.ndarray:
+    """The pose turned half about the belt normal through the area centroid of its footprint (the
+    convex hull of the model seen along the normal): where a footprint is centrally symmetric, it
+    maps onto itself."""
+    verts = transform_points(T_base_part, np.asarray(model.vertices))
+    T_base_plane = plane_frame(plane, verts.mean(axis=0))
+    xy = transform_points(invert(T_base_plane), verts)[:, :2]
+    hull = xy[ConvexHull(xy).vertices]
+    x, y = hull[:, 0], hull[:, 1]
+    cross = x * np.roll(y, -1) - np.roll(x, -1) * y
+    centre = np.array([((x + np.roll(x, -1)) * cross).sum(), ((y + np.roll(y, -1)) * cross).sum()]) / (3 * cross.sum())
+    pivot = transform_points(T_base_plane, np.array([[centre[0], centre[1], 0.0]]))[0]
+    H = rotation_about(plane.normal, np.pi)
+    H[:3, 3] = pivot - H[:3, :3] @ pivot
+    return H @ T_base_part
+
+
+def rendered_alike(model: PartModel, T_a: np.ndarray, T_b: np.ndarray, camera: Camera, T_base_camera: np.ndarray,
+                    tolerance_mm: float) -> bool:
+    """Do the two poses look the same to the camera: their depths within tolerance_mm over all but
+    VIEW_TWIN_DIFFERS of the pixels either hits?"""
+    T_camera_base = invert(T_base_camera)
+    a, b = (render_model(model, T_camera_base @ T, camera, incidence=False) for T in (T_a, T_b))
+    if not a.depth.size or not b.depth.size:
+        return False
+    u0, v0 = min(a.u0, b.u0), min(a.v0, b.v0)
+    u1 = max(a.u0 + a.depth.shape[1], b.u0 + b.depth.shape[1])
+    v1 = max(a.v0 + a.depth.shape[0], b.v0 + b.depth.shape[0])
+    da, db = np.full((v1 - v0, u1 - u0), np.inf), np.full((v1 - v0, u1 - u0), np.inf)
+    for r, d in ((a, da), (b, db)):
+        d[r.v0 - v0 : r.v0 - v0 + r.depth.shape[0], r.u0 - u0 : r.u0 - u0 + r.depth.shape[1]] = r.depth
+    hit = np.isfinite(da) | np.isfinite(db)
+    with np.errstate(invalid="ignore"):
+        differ = hit & ~(np.abs(da - db) <= tolerance_mm)
+    return np.count_nonzero(differ) <= VIEW_TWIN_DIFFERS * np.count_nonzero(hit)

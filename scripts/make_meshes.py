@@ -76,12 +76,32 @@ def chamfered_plate() -> trimesh.Trimesh:
     return _extrude([(-a, -b), (a, -b), (a, b - c), (a - c, b), (-a, b)], 4.0)
 
 
+def stepped_block() -> trimesh.Trimesh:
+    """70 x 45 mm block, 15 mm high with a 30 mm long step to 35 mm at one end (an L profile in x-z,
+    45 mm deep along y); origin at its bounding-box centre. No symmetry, no holes: a solid part
+    with a tall and a low top, of another character than the plates and the thin-flanged bracket
+    (an untuned part: benched from the bare mesh, --mesh, with no recipe)."""
+    profile = np.array([(-35, 0), (35, 0), (35, 35), (5, 35), (5, 15), (-35, 15)], dtype=float)
+    n = len(profile)
+    verts = np.vstack([np.c_[profile[:, 0], np.full(n, y), profile[:, 1]] for y in (-22.5, 22.5)])
+    cap = [(0, 1, 4), (0, 4, 5), (1, 2, 3), (1, 3, 4)]  # the L as two convex quads sharing 1-4
+    faces = cap + [(a + n, c + n, b + n) for a, b, c in cap]
+    for i in range(n):
+        j = (i + 1) % n
+        faces += [(i, n + i, j), (j, n + i, n + j)]
+    mesh = trimesh.Trimesh(verts, np.asarray(faces), process=True)
+    mesh.fix_normals()
+    mesh.apply_translation(-mesh.bounding_box.centroid)
+    return mesh
+
+
 def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     for name, make in (
         ("blank_100x100x5", blank),
         ("l_bracket_80x50x40", l_bracket),
         ("chamfered_plate_80x60x4", chamfered_plate),
+        ("stepped_block_70x45x35", stepped_block),
     ):
         mesh = make()
         assert mesh.is_watertight, name

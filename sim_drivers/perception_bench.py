@@ -38,7 +38,7 @@ outcome, errors, the pipeline's rejection reasons), and ``methods``: per method 
 ``false_positives``, ``distractors_accepted``, ``rejected_truth_unsupported_rate`` (cellctl: the
 share of parts that were rejected and whose true pose fails verification too),
 ``rejected_truth_ambiguous_rate`` (cellctl: rejected parts whose true pose verifies, but so does
-a near-symmetric twin of it; the rest of ``rejected_rate`` are parts the data support and the
+a twin of it, near-symmetric or its half turn on the belt seen alike; the rest of ``rejected_rate`` are parts the data support and the
 pipeline missed), ``t_err_mm`` / ``r_err_deg`` / ``add_mm`` / ``adds_mm`` as {median, p95, max},
 ``ms_per_part`` / ``ms_per_frame`` as {median, p95}, ``stages_ms`` (per stage, per frame,
 {median, p95}), ``by_kind`` (single / clutter: the same rates and errors),
@@ -697,7 +697,8 @@ def format_report(report: dict) -> str:
             lines.append(f"{name} rejected although the true pose verifies: "
                          f"{100 * (m['rejected_rate'] - unsupported - ambiguous):.1f}%; rejected, and the true "
                          f"pose fails verification too (the data do not support it): {100 * unsupported:.1f}%; "
-                         f"rejected, and a near-symmetric twin of the true pose verifies as well: {100 * ambiguous:.1f}%")
+                         f"rejected, and a twin of the true pose (near-symmetric, or seen alike half turned) "
+                         f"verifies as well: {100 * ambiguous:.1f}%")
         if m.get("rejection_reasons"):
             lines.append(f"{name} rejection reasons: " + "; ".join(f"{k} x{v}" for k, v in m["rejection_reasons"].items()))
     sp = report.get("speedup_vs_baseline")

@@ -109,3 +109,96 @@ def test_a_twin_the_depth_explains_as_well_makes_the_pose_ambiguous_even_if_a_li
                                                    holder)["per_part"]]
     assert "accepted_wrong" not in outcomes, outcomes
     assert any(r.reason.startswith("ambiguous") for r in result.rejections)
+
+
+STEPPED_BLOCK = PARTS / "meshes" / "stepped_block_70x45x35.stl"
+
+
+@pytest.fixture(scope="module")
+def stepped(model_cache):
+    from sim_drivers import perception_bench as pb
+
+    return pb._Models([pb.spec_from_mesh(STEPPED_BLOCK)], model_cache)
+
+
+def test_a_half_turn_on_the_belt_maps_a_rectangular_footprint_onto_itself(stepped):
+    """Standing on its step the block's footprint is its 70 x 45 bounding rectangle: turned half about
+    the belt normal through the footprint's centre it covers the same rectangle (the centre is not
+    the centroid, which lies 7 mm towards the step)."""
+    from perception.types import Plane
+    from perception.verify import half_turned_on_belt
+
+    block = stepped.models[0]
+    belt = Plane(np.array([0.0, 0.0, 1.0]), 0.0)
+    upside_down = pose(t=(450.0, 10.0, 17.5)) @ rotation_about((1, 0, 0), np.pi)  # the step's top on the belt
+    turned = half_turned_on_belt(block, upside_down, belt)
+    assert np.degrees(np.arccos(np.clip((np.trace(upside_down[:3, :3].T @ turned[:3, :3]) - 1) / 2, -1, 1))) > 179
+    for T in (upside_down, turned):
+        v = transform_points(T, np.asarray(block.vertices))
+        assert np.allclose(v[:, :2].min(axis=0), [415.0, -12.5], atol=1e-6)
+        assert np.allclose(v[:, :2].max(axis=0), [485.0, 32.5], atol=1e-6)
+        assert np.isclose(v[:, 2].min(), 0.0, atol=1e-6)
+
+
+@pytest.mark.parametrize(("profile", "seed", "index"), [("structured_light", 0, 43), ("stereo", 0, 89),
+                                                        ("tof", 0, 105), ("tof", 0, 67),
+                                                        ("tof", 0, 188)])
+def test_a_part_the_camera_sees_alike_half_turned_is_never_accepted_turned(stepped, monkeypatch, profile, seed,
+                                                                          index):
+    """The stepped block has no symmetry, declared or near: it is benched from its bare mesh. Standing
+    on its step, a camera above sees a flat 70 x 45 rectangle whichever end the step is at. Without
+    the half-turned twin it was accepted 180 deg off in 4-5 % of 200 single scenes on each sensor;
+    with it, it is rejected as ambiguous, or found the right way round. (Time of flight scene 67 is
+    accepted through the smeared fit, whose twins gain the half turn too; in scene 188 the refit
+    from the half turn runs away, and the half turn is judged where it lies.)"""
+    from perception import detect as D
+    from sim_drivers import perception_bench as pb
+
+    def outcome():
+        scene = pb.make_scene(index, "single", stepped, profile, seed)
+        result = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, stepped.models,
+                          pb.DETECT_PARAMS, expected_plane=pb.BELT)
+        dets = [(d.part_name, d.T_base_part) for d in result.detections]
+        return pb.score_scene(scene, dets, stepped)["per_part"][0][1], result
+
+    with monkeypatch.context() as m:
+        m.setattr(D.verify, "rendered_alike", lambda *args: False)
+        m.setattr(D.smear, "rendered_alike", lambda *args: False)
+        assert outcome()[0] == "accepted_wrong", "precondition: accepted half turned without the twin"
+    found, result = outcome()
+    assert found in ("success", "rejected"), found
+    if found == "rejected":
+        assert any(r.reason.startswith(D.AMBIGUOUS) for r in result.rejections), [r.reason for r in result.rejections]
+
+
+def _no_half_turns(m, D):
+    m.setattr(D.verify, "rendered_alike", lambda *args: False)
+    m.setattr(D.smear, "rendered_alike", lambda *args: False)
+
+
+def _replaced_at_the_near_symmetry_margin(m, D):
+    m.setattr(D, "VIEW_TWIN_MARGIN", D.AMBIGUITY_MARGIN)
+
+
+@pytest.mark.parametrize(("index", "weakened"), [(17, _no_half_turns), (35, _replaced_at_the_near_symmetry_margin)])
+def test_in_clutter_the_half_turn_seen_alike_is_never_accepted(stepped, monkeypatch, index, weakened):
+    """Time-of-flight clutter of stepped blocks, seed 0. Scene 17: through the smear a poor fit of
+    the block (0.70 explained) had its half turn fitted well (0.98), accepted 180 deg off; the turn
+    back from there explains the returns as well. Scene 35: the half turn of the pose found
+    verified 0.011 better than the truth and replaced it at the margin a near-symmetric twin
+    needs (0.01); one the camera sees alike must be 0.05 better."""
+    from perception import detect as D
+    from sim_drivers import perception_bench as pb
+
+    def outcomes():
+        scene = pb.make_scene(index, "clutter", stepped, "tof", 0)
+        result = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, stepped.models,
+                          pb.DETECT_PARAMS, expected_plane=pb.BELT)
+        dets = [(d.part_name, d.T_base_part) for d in result.detections]
+        return [o for _, o, *_ in pb.score_scene(scene, dets, stepped)["per_part"]]
+
+    with monkeypatch.context() as m:
+        weakened(m, D)
+        assert "accepted_wrong" in outcomes(), "precondition: a block accepted half turned"
+    found = outcomes()
+    assert "accepted_wrong" not in found and "success" in found, found
