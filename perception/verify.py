@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import ConvexHull
+from scipy.spatial import ConvexHull, QhullError
 
 from perception import closest, neighbours, raster
 from perception.coarse import plane_frame
@@ -571,7 +571,10 @@ def half_turned_on_belt(model: PartModel, T_base_part: np.ndarray, plane: Plane)
     verts = transform_points(T_base_part, np.asarray(model.vertices))
     T_base_plane = plane_frame(plane, verts.mean(axis=0))
     xy = transform_points(invert(T_base_plane), verts)[:, :2]
-    hull = xy[ConvexHull(xy).vertices]
+    try:
+        hull = xy[ConvexHull(xy).vertices]
+    except QhullError:  # a footprint with no area (a mesh of one flat face, on edge): nothing turns
+        return T_base_part
     x, y = hull[:, 0], hull[:, 1]
     cross = x * np.roll(y, -1) - np.roll(x, -1) * y
     centre = np.array([((x + np.roll(x, -1)) * cross).sum(), ((y + np.roll(y, -1)) * cross).sum()]) / (3 * cross.sum())

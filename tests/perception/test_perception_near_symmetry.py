@@ -140,6 +140,19 @@ def test_a_half_turn_on_the_belt_maps_a_rectangular_footprint_onto_itself(steppe
         assert np.isclose(v[:, 2].min(), 0.0, atol=1e-6)
 
 
+def test_a_footprint_without_area_is_not_turned():
+    """A mesh of one flat face standing on its edge has a footprint with no area (no hull): the pose
+    is returned as it is (its twin is then the pose itself, and not tried), not an error."""
+    from types import SimpleNamespace
+
+    from perception.types import Plane
+    from perception.verify import half_turned_on_belt
+
+    on_edge = SimpleNamespace(vertices=np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 0.0, 10.0], [10.0, 0.0, 10.0]]))
+    T = pose(t=(450.0, 0.0, 0.0))
+    assert np.array_equal(half_turned_on_belt(on_edge, T, Plane(np.array([0.0, 0.0, 1.0]), 0.0)), T)
+
+
 @pytest.mark.parametrize(("profile", "seed", "index"), [("structured_light", 0, 43), ("stereo", 0, 89),
                                                         ("tof", 0, 105), ("tof", 0, 67),
                                                         ("tof", 0, 188)])
