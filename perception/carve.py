@@ -141,13 +141,12 @@ def _best_placement(
         for batch in _batches(model):
             if id(batch) not in spectra:
                 spectra[id(batch)] = _fitting(batch, (h, w))
-            fits, kernel_spectra, inside = spectra[id(batch)]
+            fits, kernel_spectra, inside, cells = spectra[id(batch)]
             if not fits:
                 continue
             # every footprint's best count at once; the offsets only for the one chosen
             explained = np.where(inside, _explained(spectrum, (h, w), kernel_spectra), -np.inf)
             most = explained.reshape(len(fits), -1).max(axis=1)
-            cells = np.array([batch.footprints[k].cells for k in fits])
             eligible = np.flatnonzero(most >= MIN_SCORE * cells)
             if not len(eligible):
                 continue
@@ -160,18 +159,21 @@ def _best_placement(
     return best
 
 
-def _fitting(batch: _Batch, shape: tuple[int, int]) -> tuple[list[int], np.ndarray | None, np.ndarray | None]:
-    """The footprints of a batch that fit a raster of this shape, their kernels' spectra at it, and
-    (footprints, H, W) where each footprint's cell (0, 0) can go with the footprint wholly inside."""
+def _fitting(batch: _Batch, shape: tuple[int, int]) -> tuple[list[int], np.ndarray | None, np.ndarray | None,
+                                                              np.ndarray | None]:
+    """The footprints of a batch that fit a raster of this shape, their kernels' spectra at it,
+    (footprints, H, W) where each footprint's cell (0, 0) can go with the footprint wholly inside,
+    and their cell counts."""
     h, w = shape
     fits = [k for k, fp in enumerate(batch.footprints) if fp.solid.shape[0] <= h and fp.solid.shape[1] <= w]
     if not fits:
-        return fits, None, None
+        return fits, None, None, None
     inside = np.zeros((len(fits), h, w), dtype=bool)
     for n, k in enumerate(fits):
         a, b = batch.footprints[k].solid.shape
         inside[n, : h - a + 1, : w - b + 1] = True
-    return fits, _kernel_spectra(batch.kernels[fits], shape), inside
+    cells = np.array([batch.footprints[k].cells for k in fits])
+    return fits, _kernel_spectra(batch.kernels[fits], shape), inside, cells
 
 
 def carve(

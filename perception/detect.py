@@ -538,9 +538,8 @@ AMBIGUITY_MARGIN = 0.01  # quality a pose must beat its near-symmetric twin by t
 # and this slack is refined to the end. Measured over 126 twins (three sensors, single and clutter
 # scenes of the chamfered plate): 3 iterations reach the 10-iteration quality within 0.003.
 TWIN_SCREEN_ITERATIONS = 3
-NEAR_TWIN_REACH = (5.0, 5.0)  # mm, deg: a half turn this close to a near-symmetric twin's start is that twin
-VIEW_TWIN_MARGIN = 0.05  # quality the half turn a camera sees alike must beat the pose by to replace it
 TWIN_SCREEN_SLACK = 0.02
+VIEW_TWIN_MARGIN = 0.05  # quality the half turn a camera sees alike must beat the pose by to replace it
 AMBIGUOUS = verify.AMBIGUOUS
 
 
@@ -563,14 +562,8 @@ def _disambiguate(best, segment, depth, camera, T_base_camera, params, plane, no
         return Candidate(best.model, r.T_base_part, v, "near-symmetry", r)
 
     def seen_alike(T: np.ndarray) -> np.ndarray | None:
-        turned = verify.half_turned_on_belt(best.model, T, plane)
-        if coarse.same_pose(turned, T, best.model.symmetry_group, SAME_POSE_MM, SAME_POSE_DEG):
-            return None  # a declared symmetry: the same pose
-        if any(coarse.same_pose(turned, T @ S, best.model.symmetry_group, *NEAR_TWIN_REACH)
-               for S in near_symmetries(best.model)):
-            return None  # a near-symmetric twin's start, tried already (a chamfered plate's half turn)
         tolerance = frame_limits(params, noise).tolerance_mm
-        return turned if verify.rendered_alike(best.model, T, turned, camera, T_base_camera, tolerance) else None
+        return verify.seen_alike_half_turn(best.model, T, plane, camera, T_base_camera, tolerance)
 
     def as_it_lies(T: np.ndarray) -> Candidate:
         v = _verify(best.model, T, T_base_camera, depth, camera, segment, params, plane, noise, blocked)

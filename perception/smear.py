@@ -43,7 +43,7 @@ from perception.verify import (
     half_turned_on_belt,
     render_model,
     render_window,
-    rendered_alike,
+    seen_alike_half_turn,
 )
 
 # The smear's 20-80 % rise spans 1.683 sigma of a Gaussian (2 x 0.8416): the edge band measured
@@ -542,12 +542,12 @@ def _scene_for(model: PartModel, T: np.ndarray, frame: Frame, sigma0: float, blo
 
 def _twins(model: PartModel, f: SmearFit, scene: _Scene, sigma0: float) -> list[tuple[PartModel, SmearFit]]:
     """The fit's near-symmetric twins and, where the camera sees it alike, its half turn on the belt
-    (verify.half_turned_on_belt), each fitted in full: a twin that explains the returns as well
+    (verify.seen_alike_half_turn), each fitted in full: a twin that explains the returns as well
     makes the fit ambiguous (_judged)."""
     twins = [(model, fit(model, f.T_base_part @ S, scene, sigma0)) for S in near_symmetries(model)]
-    turned = half_turned_on_belt(model, f.T_base_part, scene.plane)
-    if not same_pose(turned, f.T_base_part, model.symmetry_group, SAME_POSE_MM, SAME_POSE_DEG) and rendered_alike(
-            model, f.T_base_part, turned, scene.camera, scene.T_base_camera, CAUCHY_SIGMAS * scene.noise_mm):
+    turned = seen_alike_half_turn(model, f.T_base_part, scene.plane, scene.camera, scene.T_base_camera,
+                                  CAUCHY_SIGMAS * scene.noise_mm)
+    if turned is not None:
         # judged where it lies too (only the blur fitted), as detect's half turn is: a refit from it
         # can run away where the turned pose, as it lies, explains the returns as well;
         twin = _fitted_both_ways(model, turned, scene, sigma0)

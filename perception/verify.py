@@ -29,7 +29,7 @@ import open3d as o3d
 from scipy.spatial import ConvexHull, QhullError
 
 from perception import closest, neighbours, raster
-from perception.coarse import plane_frame
+from perception.coarse import plane_frame, same_pose
 from perception.fine import outline_sides, silhouette_edges
 from perception.geometry import (
     invert,
@@ -39,7 +39,7 @@ from perception.geometry import (
     rotation_about,
     transform_points,
 )
-from perception.models import closest_grid, mesh_scene, nearest_rest_facet
+from perception.models import closest_grid, mesh_scene, near_symmetries, nearest_rest_facet
 from perception.preprocess import grown
 from perception.types import Camera, EdgeObservations, ModelSpec, PartModel, Plane
 
@@ -562,6 +562,24 @@ def rest_tilt(model: PartModel, T_base_part: np.ndarray, plane: Plane) -> float:
 # agrees with the pose's over all but VIEW_TWIN_DIFFERS of their pixels (within the depth
 # tolerance); one that differs more the verification tells apart anyway.
 VIEW_TWIN_DIFFERS = 0.1
+SAME_TURN_MM, SAME_TURN_DEG = 1.0, 1.0  # a half turn this close to the pose is the pose (a declared symmetry)
+NEAR_TWIN_REACH_MM, NEAR_TWIN_REACH_DEG = 5.0, 5.0  # ... this close to a near-symmetric twin's start, that twin
+
+
+def seen_alike_half_turn(model: PartModel, T_base_part: np.ndarray, plane: Plane, camera: Camera,
+                         T_base_camera: np.ndarray, tolerance_mm: float) -> np.ndarray | None:
+    """The pose's half turn on the belt (half_turned_on_belt) where it is a twin to try: not the pose
+    itself under a declared symmetry, not a near-symmetric twin's start (tried as that twin: a
+    chamfered plate's half turn is its turn about z), and seen alike by the camera (rendered_alike).
+    None otherwise. The cheap tests go first: the rendering is only for what is left."""
+    turned = half_turned_on_belt(model, T_base_part, plane)
+    group = model.symmetry_group
+    if same_pose(turned, T_base_part, group, SAME_TURN_MM, SAME_TURN_DEG):
+        return None
+    if any(same_pose(turned, T_base_part @ S, group, NEAR_TWIN_REACH_MM, NEAR_TWIN_REACH_DEG)
+           for S in near_symmetries(model)):
+        return None
+    return turned if rendered_alike(model, T_base_part, turned, camera, T_base_camera, tolerance_mm) else None
 
 
 def half_turned_on_belt(model: PartModel, T_base_part: np.ndarray, plane: Plane) -> np.ndarray:

@@ -38,8 +38,8 @@ outcome, errors, the pipeline's rejection reasons), and ``methods``: per method 
 ``false_positives``, ``distractors_accepted``, ``rejected_truth_unsupported_rate`` (cellctl: the
 share of parts that were rejected and whose true pose fails verification too),
 ``rejected_truth_ambiguous_rate`` (cellctl: rejected parts whose true pose verifies, but so does
-a twin of it, near-symmetric or its half turn on the belt seen alike; the rest of ``rejected_rate`` are parts the data support and the
-pipeline missed), ``t_err_mm`` / ``r_err_deg`` / ``add_mm`` / ``adds_mm`` as {median, p95, max},
+a twin of it, near-symmetric or its half turn on the belt seen alike; the rest of
+``rejected_rate`` are parts the data support and the pipeline missed), ``t_err_mm`` / ``r_err_deg`` / ``add_mm`` / ``adds_mm`` as {median, p95, max},
 ``ms_per_part`` / ``ms_per_frame`` as {median, p95}, ``stages_ms`` (per stage, per frame,
 {median, p95}), ``by_kind`` (single / clutter: the same rates and errors),
 ``by_part`` (per part type), ``rejection_reasons`` (cellctl: per criterion, how many

@@ -176,7 +176,6 @@ def test_a_part_the_camera_sees_alike_half_turned_is_never_accepted_turned(stepp
 
     with monkeypatch.context() as m:
         m.setattr(D.verify, "rendered_alike", lambda *args: False)
-        m.setattr(D.smear, "rendered_alike", lambda *args: False)
         assert outcome()[0] == "accepted_wrong", "precondition: accepted half turned without the twin"
     found, result = outcome()
     assert found in ("success", "rejected"), found
@@ -186,7 +185,6 @@ def test_a_part_the_camera_sees_alike_half_turned_is_never_accepted_turned(stepp
 
 def _no_half_turns(m, D):
     m.setattr(D.verify, "rendered_alike", lambda *args: False)
-    m.setattr(D.smear, "rendered_alike", lambda *args: False)
 
 
 def _replaced_at_the_near_symmetry_margin(m, D):
