@@ -1,7 +1,7 @@
 """`cell bench perception`: the perception benchmark on simulated scans with known ground truth.
 
     cell bench perception [--recipe PATH | --mesh PATH]... [--scenes N] [--clutter N]
-                          [--profile NAME] [--seed K] [--json PATH] [--no-baseline]
+                          [--profile NAME] [--seed K] [--json PATH] [--no-baseline] [--one-process]
 
 Renders scenes with the simulated scanner, runs the controller's pipeline and, on the same scenes
 in the same run, the standard open3d baseline, and prints success / accepted-wrong / rejected
@@ -36,6 +36,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=None, help="write the full report as JSON here")
     parser.add_argument("--no-baseline", action="store_true", help="skip the open3d baseline (faster)")
+    parser.add_argument("--one-process", action="store_true",
+                        help="no second process matching a frame's segments ahead (to compare)")
 
 
 def _engine():
@@ -74,7 +76,8 @@ def run(args) -> int:
             raise engine.BenchError("scene counts must be >= 0")
         clutter = args.clutter if args.clutter is not None else args.scenes // 4
         config = engine.BenchConfig(specs=tuple(specs), scenes=args.scenes, clutter_scenes=clutter,
-                                    profile=args.profile, seed=args.seed, baseline=not args.no_baseline)
+                                    profile=args.profile, seed=args.seed, baseline=not args.no_baseline,
+                                    second_process=not args.one_process)
 
         def progress(kind, i, rows):
             print(f"\r{kind} scene {i + 1}", end="", file=sys.stderr, flush=True)

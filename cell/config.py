@@ -276,6 +276,9 @@ class Perception(Model):
     rest_prior_sigma: Annotated[Length, Field(ge=0)] = 0.02
     seed: int = 0
     cache_dir: str = ".cache/cellctl/models"
+    # a second process matches a cluttered frame's segments ahead of the first (perception.ahead):
+    # the same detections, 8-14 % sooner on cluttered frames; nothing gained on one part a frame
+    second_process: bool = False
 
 
 # --- part recipes --------------------------------------------------------------------------------

@@ -180,3 +180,4 @@ class CellRun:
     def close(self) -> None:
         self.ledger.close()
         self.wired.close()
+        self.vision.close()

@@ -18,6 +18,7 @@ import numpy as np
 
 from cell.config import CellConfig, Recipe
 from drivers.types import PointCloudFrame
+from perception.ahead import AheadWorker
 from perception.detect import DetectParams, detect, prepare_models
 from perception.models import ModelSpec, load_model
 from perception.types import Camera
@@ -60,6 +61,7 @@ class Vision:
         started = time.perf_counter()
         self.models = [load_model(model_spec(r), cache_dir) for r in config.recipes.values()]
         prepare_models(self.models)
+        self.ahead = AheadWorker(self.models) if config.perception.second_process else None
         self.model_prep_ms = (time.perf_counter() - started) * 1000.0
         self.T_base_camera = config.frames.T_base_camera.matrix()
         p = config.perception
@@ -69,6 +71,10 @@ class Vision:
             rest_prior_sigma_mm=p.rest_prior_sigma,
         )
         self.station = np.asarray(config.frames.scan_station, dtype=float)
+
+    def close(self) -> None:
+        if self.ahead is not None:
+            self.ahead.close()
 
     def symmetry_group(self, recipe_name: str) -> list[np.ndarray]:
         """The part-frame transforms under which the part looks the same (identity included)."""
@@ -88,7 +94,7 @@ class Vision:
             # a re-scan should not repeat the same random draws that just failed
             params = dataclasses.replace(params, seed=params.seed + 7919 * attempt)
         started = time.perf_counter()
-        result = detect(frame.points, frame.depth, camera, self.T_base_camera, self.models, params)
+        result = detect(frame.points, frame.depth, camera, self.T_base_camera, self.models, params, ahead=self.ahead)
         wall_ms = (time.perf_counter() - started) * 1000.0
         chosen, reason = self._at_station(result)
         return StationMatch(chosen, reason, dict(result.timings_ms), wall_ms,

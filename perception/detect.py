@@ -28,6 +28,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError
 
+from perception import ahead as ahead_mod
 from perception import carve, coarse, fine, preprocess, smear, sweep, verify
 from perception.geometry import (
     canonical_pose,
@@ -941,8 +942,12 @@ class _FrameMatcher:
     - mostly claimed by an accepted part: a fragment of it, dropped.
     """
 
-    def __init__(self, seg, depth, camera, T_base_camera, models, params, timings):
+    def __init__(self, seg, depth, camera, T_base_camera, models, params, timings, ahead=None):
         self.seg, self.camera, self.T_base_camera = seg, camera, T_base_camera
+        self.ahead: ahead_mod.AheadWorker | None = ahead
+        # segments whose first match the second process may have made (with the labels then)
+        self.offered: dict[int, tuple[SceneSegment, np.ndarray]] = {}
+        self.first_ahead: dict[int, tuple[SceneSegment, np.ndarray]] = {}  # ... and made
         self.depth = np.asarray(depth, dtype=np.float64)
         self.models, self.params, self.timings = models, params, timings
         self.labels = _foreground_labels(seg.segments, self.depth.shape)
@@ -960,18 +965,80 @@ class _FrameMatcher:
         self.ransac_later: list[_Work] = []
 
     def run(self) -> None:
-        queue = [_Work(s) for s in self.seg.segments]
-        while queue:
-            work = queue.pop(0)
-            if _found_already(work.segment.pixels, self.claimed):
-                continue  # a fragment of a part already found (a flange seen apart from its base)
-            queue[0:0] = self._match(work)
-            if not queue:
-                queue, self.later = self.later, []
-            if not queue:
-                queue, self.ransac_later = self._last_resorts(), []
+        self._offer_first_matches()
+        try:
+            queue = [_Work(s) for s in self.seg.segments]
+            while queue:
+                work = queue.pop(0)
+                if _found_already(work.segment.pixels, self.claimed):
+                    continue  # a fragment of a part already found (a flange seen apart from its base)
+                queue[0:0] = self._match(work)
+                if not queue:
+                    queue, self.later = self.later, []
+                if not queue:
+                    queue, self.ransac_later = self._last_resorts(), []
+        finally:
+            if self.ahead is not None:
+                self.ahead.end_frame()
         self.rejected = [r for r in self.rejected if not _found_already(r[0].pixels, self.claimed)]
         self._polish_accepted()
+
+    def _first_ransac(self) -> str:
+        return RANSAC_LATER if self.params.coarse_strategy == "auto" else RANSAC_FALLBACK
+
+    def _offer_first_matches(self) -> None:
+        """The frame for the second process (perception.ahead), and its clusters' first matches."""
+        if self.ahead is None:
+            return
+        self.ahead.begin_frame((self.seg, self.depth, self.camera, self.T_base_camera, self.params,
+                                self._first_ransac()))
+        self._offer(self.seg.segments)
+
+    def _offer(self, segments: Sequence[SceneSegment]) -> None:
+        """Let the second process match these queued segments from the last one back, while this
+        one works from the first: a segment's first match, and its fit through the smear where
+        that match rejects it, depend only on the frame and on where the other segments are
+        (_ahead_first_match). One segment alone it could not match before this one does."""
+        if self.ahead is None or len(segments) < 2:
+            return
+        labels = self.labels.copy()
+        for s in segments:
+            self.offered[s.index] = (s, labels)
+        self.ahead.offer(_ahead_first_match, [s.index for s in reversed(segments)], (list(segments), labels))
+
+    def _from_ahead(self, task: int, segment: SceneSegment, labels: np.ndarray):
+        """The second process's result of `task` on a segment offered with `labels`, or None. It
+        stands only where every other segment's foreground is what it was then (`blocked`, in
+        match_segment): a piece cut since from a segment that overlapped this one would be new
+        outline where this one's cannot show."""
+        out = self.ahead.take(task)
+        if out is None or not np.array_equal(_others(self.labels, segment), _others(labels, segment)):
+            return None
+        result, timings = out
+        for k, v in timings.items():
+            if k in self.timings:
+                self.timings[k] += v
+        return result
+
+    def _first_match(self, segment: SceneSegment, ransac: str):
+        """_match_segment(segment, ransac=ransac), from the second process where it did it."""
+        offered = self.offered.pop(segment.index, None)
+        if offered is not None and offered[0] is segment:
+            out = self._from_ahead(segment.index, segment, offered[1])
+            if out is not None:
+                self.first_ahead[segment.index] = offered
+                return out
+        return self._match_segment(segment, ransac=ransac)
+
+    def _first_smeared(self, segment: SceneSegment, cands: list[Candidate]) -> Candidate | None:
+        """_match_smeared(segment, cands) after the first match: from the second process where
+        that match was its own (so `cands` are the ones it fitted from)."""
+        offered = self.first_ahead.pop(segment.index, None)
+        if offered is not None and offered[0] is segment:
+            out = self._from_ahead(ahead_mod.FOLLOW_UP + segment.index, segment, offered[1])
+            if out is not None:
+                return out[0]
+        return self._match_smeared(segment, cands)
 
     def _polish_accepted(self) -> None:
         """On a sensor that smears tall steps, every part the normal path accepted is fitted once
@@ -1038,8 +1105,8 @@ class _FrameMatcher:
         if work.ransac_only:
             return self._match_by_ransac(work)
         segment = work.segment
-        later = RANSAC_LATER if self.params.coarse_strategy == "auto" else RANSAC_FALLBACK
-        best, cands, ms = self._match_segment(segment, ransac=later)
+        later = self._first_ransac()
+        best, cands, ms = self._first_match(segment, later)
         if best is not None:
             return self._accept_or_wait(work, best, ms)
         trimmed = self._trimmed(work)
@@ -1058,7 +1125,7 @@ class _FrameMatcher:
                 rest = self._carve_by_best(segment, cands)
                 if rest is not None:
                     return rest
-            smeared = self._match_smeared(segment, cands)
+            smeared = self._first_smeared(segment, cands)
             if smeared is not None:
                 cands = [*cands, smeared]
                 if smeared.verdict.accepted:
@@ -1105,6 +1172,7 @@ class _FrameMatcher:
         return int(np.count_nonzero(self.claimed.ravel()[pixels]))
 
     def _works(self, segments: list[SceneSegment], cut_depth: int = 0, carved: bool = False) -> list[_Work]:
+        self._offer(segments)
         return [_Work(s, cut_depth, carved, self._claimed_px(s.pixels)) for s in segments]
 
     def _trimmed(self, work: _Work) -> list[_Work] | None:
@@ -1352,6 +1420,40 @@ class _FrameMatcher:
         return all(_share_claimed(s.pixels, mask) >= JOIN_MIN_SHARE for s in (a, b))
 
 
+def _ahead_first_match(index, models, seg, depth, camera, T_base_camera, params, ransac, segments, labels):
+    """Task `index` of perception.ahead's second process: the first match of the queued segment
+    `index` (one of `segments`, offered with the frame's `labels` then), as the frame matcher
+    makes it, with its stage times; and where it rejects the segment on a sensor that smears
+    tall steps, the follow-up task of fitting it through the smear (_ahead_smeared_match),
+    which the matcher does next unless the segment cuts, joins or carves."""
+    segment = next(s for s in segments if s.index == index)
+    matcher = _ahead_matcher(seg, depth, camera, T_base_camera, models, params, labels)
+    best, cands, ms = matcher._match_segment(segment, ransac=ransac)
+    follow_up = None
+    if best is None and "oversize_mm" not in ms and _smear_frame(depth, camera, T_base_camera, seg) is not None:
+        follow_up = (ahead_mod.FOLLOW_UP + index, _ahead_smeared_match, (segment, labels, cands))
+    return ((best, cands, ms), ms), follow_up
+
+
+def _ahead_smeared_match(task, models, seg, depth, camera, T_base_camera, params, ransac, segment, labels, cands):
+    """Follow-up task of _ahead_first_match: the segment fitted through the smear from its first
+    match's candidates (_FrameMatcher._match_smeared), with its stage times."""
+    matcher = _ahead_matcher(seg, depth, camera, T_base_camera, models, params, labels)
+    smeared = matcher._match_smeared(segment, cands)
+    return ((smeared,), matcher.timings), None
+
+
+def _ahead_matcher(seg, depth, camera, T_base_camera, models, params, labels) -> _FrameMatcher:
+    matcher = _FrameMatcher(seg, depth, camera, T_base_camera, models, params, _stage_times())
+    matcher.labels = labels
+    return matcher
+
+
+def _stage_times() -> dict[str, float]:
+    return dict.fromkeys(("features", "coarse", "fine", "verify", "disambiguate", "claim", "smear", "sweep", "polish",
+                          "segment"), 0.0)
+
+
 def prepare_models(models: Sequence[PartModel]) -> None:
     """Build what matching would otherwise build on first use: each model's raycasting scene and
     its carving footprints (~1 s for the two demo parts, which the first cluttered frame paid),
@@ -1380,11 +1482,15 @@ def detect(
     params: DetectParams,
     *,
     expected_plane: Plane | None = None,
+    ahead: ahead_mod.AheadWorker | None = None,
 ) -> DetectionResult:
     """Find every modelled part in one frame.
 
     points_camera: (N, 3) mm, camera frame, the valid returns of `depth` ((H, W) mm, NaN = none).
     expected_plane: the belt in the base frame from calibration; guards the RANSAC plane.
+    ahead: a second process for these models (perception.ahead), which matches the frame's
+    clusters ahead of this one: the same detections, sooner. Stage times then add up both
+    processes' work; `total` is the wall time.
     Detections come best first: the most completely seen part (highest inlier ratio, fitness)
     is the one to pick first.
     """
@@ -1396,7 +1502,7 @@ def detect(
     timings.update(seg.timings_ms)
     for k in ("features", "coarse", "fine", "verify", "disambiguate", "claim", "smear", "sweep", "polish"):
         timings[k] = 0.0
-    matcher = _FrameMatcher(seg, depth, camera, T_base_camera, models, params, timings)
+    matcher = _FrameMatcher(seg, depth, camera, T_base_camera, models, params, timings, ahead)
     matcher.run()
     rejections = [_rejection(segment, cands, ms) for segment, cands, ms in matcher.rejected]
     T_camera_base = invert(T_base_camera)

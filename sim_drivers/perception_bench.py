@@ -30,8 +30,10 @@ ADD is the mean model-point distance minimised over the symmetry group; ADD-S th
 closest-point distance. ``ms_per_part`` is a frame's wall time divided by its ground-truth parts.
 
 JSON report (``cell bench perception --json``), top level: ``profile``, ``scenes`` (all scenes),
-``single_scenes``, ``clutter_scenes``, ``seed``, ``models``, ``model_prep_ms`` (once, not in the
-per-part times), ``wall_s``, ``criteria``, ``speedup_vs_baseline`` (baseline median ms per part /
+``single_scenes``, ``clutter_scenes``, ``seed``, ``second_process`` (whether perception.ahead's
+worker matched segments ahead: then the per-stage times add up both processes' work, while
+``ms_per_part`` stays wall time), ``models``, ``model_prep_ms`` (once, not in the per-part
+times; with the second process, its preparation too), ``wall_s``, ``criteria``, ``speedup_vs_baseline`` (baseline median ms per part /
 cellctl's), ``failures`` (up to 200 records per method: method, scene kind and index, part,
 outcome, errors, the pipeline's rejection reasons), and ``methods``: per method (``cellctl``,
 ``baseline``) ``parts``, ``success_rate``, ``accepted_wrong_rate``, ``rejected_rate``,
@@ -63,6 +65,7 @@ import trimesh
 from scipy.spatial import ConvexHull
 
 from drivers.types import CameraIntrinsics
+from perception.ahead import AheadWorker
 from perception.detect import (
     AMBIGUOUS,
     OVERSIZE_RATIO,
@@ -119,6 +122,7 @@ class BenchConfig:
     profile: str = "structured_light"
     seed: int = 0
     baseline: bool = True
+    second_process: bool = True  # perception.ahead's worker matches a cluttered frame's segments ahead
     cache_dir: Path = field(default_factory=lambda: Path(tempfile.gettempdir()) / "cellctl-bench-models")
 
 
@@ -555,7 +559,18 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
     t_models = time.perf_counter()
     models = _Models(config.specs, config.cache_dir)
     prepare_models(models.models)
+    ahead = AheadWorker(models.models) if config.second_process else None
+    if ahead is not None:
+        ahead.wait_ready()
     model_ms = (time.perf_counter() - t_models) * 1e3
+    try:
+        return _run_scenes(config, models, model_ms, ahead, progress)
+    finally:
+        if ahead is not None:
+            ahead.close()
+
+
+def _run_scenes(config: BenchConfig, models: _Models, model_ms: float, ahead, progress) -> dict:
     rows: dict[str, list[dict]] = {m: [] for m in METHODS}
     failures: dict[str, list[dict]] = {m: [] for m in METHODS}
     plan = [("single", i) for i in range(config.scenes)] + [("clutter", i) for i in range(config.clutter_scenes)]
@@ -566,7 +581,7 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
         t0 = time.perf_counter()
         try:
             res = detect(scene.points_camera, scene.depth, CAMERA, T_BASE_CAMERA, models.models, params,
-                         expected_plane=BELT)
+                         expected_plane=BELT, ahead=ahead)
             dets = [(d.part_name, d.T_base_part) for d in res.detections]
             stages = {k: v for k, v in res.timings_ms.items() if k != "total"}
             reasons = [f"{r.best_part}: {r.reason}" for r in res.rejections]
@@ -599,6 +614,7 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
         "single_scenes": config.scenes,
         "clutter_scenes": config.clutter_scenes,
         "seed": config.seed,
+        "second_process": ahead is not None,
         "models": [m.name for m in models.models],
         "model_prep_ms": model_ms,
         "wall_s": time.perf_counter() - t_run,
@@ -661,7 +677,8 @@ def _f(x, nd=3) -> str:
 
 def format_report(report: dict) -> str:
     lines = [f"perception bench: profile {report['profile']}, {report['single_scenes']} single + "
-             f"{report['clutter_scenes']} clutter scenes, seed {report['seed']}, models {', '.join(report['models'])}"]
+             f"{report['clutter_scenes']} clutter scenes, seed {report['seed']}, models {', '.join(report['models'])}"
+             + ("" if report.get("second_process") else ", one process")]
     methods = report["methods"]
     hdr = (f"{'method':9s} {'parts':>5s} {'success':>8s} {'wrong':>7s} {'reject':>7s} {'FP':>3s} "
            f"{'t mm med/p95/max':>22s} {'r deg med/p95/max':>22s} {'ADD med':>8s} {'ADD-S med':>9s} "
