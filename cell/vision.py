@@ -61,7 +61,7 @@ class Vision:
         started = time.perf_counter()
         self.models = [load_model(model_spec(r), cache_dir) for r in config.recipes.values()]
         prepare_models(self.models)
-        self.ahead = AheadWorker(self.models) if config.perception.second_process else None
+        self.ahead = self._second_process() if config.perception.second_process else None
         self.model_prep_ms = (time.perf_counter() - started) * 1000.0
         self.T_base_camera = config.frames.T_base_camera.matrix()
         p = config.perception
@@ -71,6 +71,13 @@ class Vision:
             rest_prior_sigma_mm=p.rest_prior_sigma,
         )
         self.station = np.asarray(config.frames.scan_station, dtype=float)
+
+    def _second_process(self) -> AheadWorker | None:
+        try:
+            return AheadWorker(self.models)
+        except OSError as exc:  # no process to be had: matching is the same in one, only slower
+            log.warning("perception.second_process: no second process (%s); matching in one", exc)
+            return None
 
     def close(self) -> None:
         if self.ahead is not None:

@@ -46,6 +46,7 @@ perception:
   min_cluster_points: 200
   rest_prior_sigma: 0.02 mm  # the fit holds a part's resting face on the belt this tightly (0: off)
   seed: 0
+  second_process: false  # true: a second process matches a frame's segments ahead (pays with several parts a frame)
 
 records:
   database: records/demo_cell.sqlite

@@ -34,7 +34,8 @@ log = logging.getLogger(__name__)
 SLOTS = 512  # task numbers of a frame: its offered tasks below FOLLOW_UP, their follow-ups above
 FOLLOW_UP = SLOTS // 2
 FREE, MATCHER, WORKER = 0, 1, 2
-RESULT_TIMEOUT_S = 120.0  # a worker this late with a task it took is taken for hung, and stopped
+RESULT_TIMEOUT_S = 20.0  # a worker this late with a task it took is taken for hung, and stopped (a
+# segment's match takes seconds at most)
 POLL_S = 0.5  # how often a wait checks that the worker is still alive
 READY = -1  # the frame number of the message that says the worker has prepared its models
 

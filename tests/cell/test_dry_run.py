@@ -51,3 +51,17 @@ def test_cli_dry_run_bad_input_exits_2(tmp_path, capsys):
     assert main(["dry-run", str(DEMO), "--parts", "1", "--faults", str(bad), "--db", str(tmp_path / "l.sqlite")]) == 2
     err = capsys.readouterr().err
     assert "explode" in err and "Traceback" not in err
+
+
+def test_a_cell_with_the_second_process_runs_and_stops_it(tmp_path):
+    from cellrig import demo_config
+
+    config = demo_config()
+    config = config.model_copy(update={"perception": config.perception.model_copy(update={"second_process": True})})
+    run = make_run(tmp_path, parts=3, seed=5, wires=False, config=config)
+    worker = run.vision.ahead
+    assert worker is not None and worker.alive
+    report = run_to_end(run)  # (closes the run)
+    assert report["final_state"] == "Complete", report["final_cause"]
+    assert report["stamped"] == 3 and report["accounted"]
+    assert not worker.alive  # the run's end stops the second process
