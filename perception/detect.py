@@ -994,17 +994,18 @@ class _FrameMatcher:
                                 self._first_ransac()))
         self._offer(self.seg.segments)
 
-    def _offer(self, segments: Sequence[SceneSegment]) -> None:
+    def _offer(self, segments: Sequence[SceneSegment], cut_depth: int = 0) -> None:
         """Let the second process match these queued segments from the last one back, while this
         one works from the first: a segment's first match, and its fit through the smear where
         that match rejects it, depend only on the frame and on where the other segments are
-        (_ahead_first_match). One segment alone it could not match before this one does."""
+        (_ahead_first_match). One segment alone it could not match before this one does.
+        cut_depth: their works' (_Work.cut_depth)."""
         if self.ahead is None or len(segments) < 2:
             return
         labels = self.labels.copy()
         for s in segments:
             self.offered[s.index] = (s, labels)
-        self.ahead.offer(_ahead_first_match, [s.index for s in reversed(segments)], (list(segments), labels))
+        self.ahead.offer(_ahead_first_match, [s.index for s in reversed(segments)], (list(segments), labels, cut_depth))
 
     def _from_ahead(self, task: int, segment: SceneSegment, labels: np.ndarray):
         """The second process's result of `task` on a segment offered with `labels`, or None. It
@@ -1172,7 +1173,7 @@ class _FrameMatcher:
         return int(np.count_nonzero(self.claimed.ravel()[pixels]))
 
     def _works(self, segments: list[SceneSegment], cut_depth: int = 0, carved: bool = False) -> list[_Work]:
-        self._offer(segments)
+        self._offer(segments, cut_depth)
         return [_Work(s, cut_depth, carved, self._claimed_px(s.pixels)) for s in segments]
 
     def _trimmed(self, work: _Work) -> list[_Work] | None:
@@ -1420,17 +1421,20 @@ class _FrameMatcher:
         return all(_share_claimed(s.pixels, mask) >= JOIN_MIN_SHARE for s in (a, b))
 
 
-def _ahead_first_match(index, models, seg, depth, camera, T_base_camera, params, ransac, segments, labels):
+def _ahead_first_match(index, models, seg, depth, camera, T_base_camera, params, ransac, segments, labels, cut_depth):
     """Task `index` of perception.ahead's second process: the first match of the queued segment
-    `index` (one of `segments`, offered with the frame's `labels` then), as the frame matcher
-    makes it, with its stage times; and where it rejects the segment on a sensor that smears
-    tall steps, the follow-up task of fitting it through the smear (_ahead_smeared_match),
-    which the matcher does next unless the segment cuts, joins or carves."""
+    `index` (one of `segments`, offered with the frame's `labels` then and their works'
+    `cut_depth`), as the frame matcher makes it, with its stage times. Where that match rejects
+    the segment on a sensor that smears tall steps and the segment does not cut into pieces, the
+    follow-up task is fitting it through the smear (_ahead_smeared_match), which the matcher does
+    next unless the segment joins or carves. (A segment that cuts is matched as its pieces: its
+    smeared fit had kept the worker from them.)"""
     segment = next(s for s in segments if s.index == index)
     matcher = _ahead_matcher(seg, depth, camera, T_base_camera, models, params, labels)
     best, cands, ms = matcher._match_segment(segment, ransac=ransac)
     follow_up = None
-    if best is None and "oversize_mm" not in ms and _smear_frame(depth, camera, T_base_camera, seg) is not None:
+    if (best is None and "oversize_mm" not in ms and _smear_frame(depth, camera, T_base_camera, seg) is not None
+            and not _cut_pieces(segment.pixels, depth.shape, params.min_cluster_points, cut_depth)[0]):
         follow_up = (ahead_mod.FOLLOW_UP + index, _ahead_smeared_match, (segment, labels, cands))
     return ((best, cands, ms), ms), follow_up
 
