@@ -114,11 +114,12 @@ def _serve(models, jobs, results, lock, frame_no, owner) -> None:
             owner[i] = WORKER
         try:
             result, follow_up = task(i, models, *frame_args, *extra)
+            data = dumps(result, models)
         except Exception as exc:  # the matcher does the task itself
             log.warning("worker failed task %d: %s: %s", i, type(exc).__name__, exc)
             results.put((frame, i, None))
             continue
-        results.put((frame, i, dumps(result, models)))
+        results.put((frame, i, data))
         if follow_up is not None:
             tasks.append(follow_up)  # after every offered task: those come first
 

@@ -1421,6 +1421,9 @@ class _FrameMatcher:
         return all(_share_claimed(s.pixels, mask) >= JOIN_MIN_SHARE for s in (a, b))
 
 
+MATCH_STAGES = ("features", "coarse", "fine", "verify", "disambiguate", "claim", "smear", "sweep", "polish")
+
+
 def _ahead_first_match(index, models, seg, depth, camera, T_base_camera, params, ransac, segments, labels, cut_depth):
     """Task `index` of perception.ahead's second process: the first match of the queued segment
     `index` (one of `segments`, offered with the frame's `labels` then and their works'
@@ -1454,8 +1457,7 @@ def _ahead_matcher(seg, depth, camera, T_base_camera, models, params, labels) ->
 
 
 def _stage_times() -> dict[str, float]:
-    return dict.fromkeys(("features", "coarse", "fine", "verify", "disambiguate", "claim", "smear", "sweep", "polish",
-                          "segment"), 0.0)
+    return dict.fromkeys(MATCH_STAGES, 0.0)
 
 
 def prepare_models(models: Sequence[PartModel]) -> None:
@@ -1504,8 +1506,7 @@ def detect(
                         models)
     timings = {k: 0.0 for k in ("crop", "plane", "outliers", "voxel", "cluster", "segment", "noise")}
     timings.update(seg.timings_ms)
-    for k in ("features", "coarse", "fine", "verify", "disambiguate", "claim", "smear", "sweep", "polish"):
-        timings[k] = 0.0
+    timings.update(_stage_times())
     matcher = _FrameMatcher(seg, depth, camera, T_base_camera, models, params, timings, ahead)
     matcher.run()
     rejections = [_rejection(segment, cands, ms) for segment, cands, ms in matcher.rejected]
