@@ -139,7 +139,10 @@ def test_stop_interrupts_a_move(kind):
 @pytest.mark.parametrize("kind", KINDS)
 def test_protective_stop_mid_move_and_unlock_only_after_5_s(kind):
     async def body():
-        async with rig(kind, faults=PSTOP_MID_MOVE) as r:
+        # at 5x, not the rigs' 50x: the refused unlock must come within 5 sim-s of the stop, and at
+        # 50x that is 0.1 s of wall time for four calls through the UR driver's child process (a
+        # loaded CI machine took longer, and the unlock went through)
+        async with rig(kind, speed=5.0, faults=PSTOP_MID_MOVE) as r:
             robot = await ready(r)
             target = (300.0, 300.0, 300.0)
             with pytest.raises(ProtectiveStop):
