@@ -117,7 +117,8 @@ def test_move_j_tracks_joints_and_moves_the_tcp_continuously():
 
 
 def test_scripted_protective_stop_mid_move_and_unlock_after_5_s():
-    twins = demo_twins(speed=100.0, faults=[{"device": "robot", "fault": "protective_stop", "call": 1}])
+    # at 10x: the refused unlock must come within 5 sim-s of the stop, 50 ms of wall time at 100x
+    twins = demo_twins(speed=10.0, faults=[{"device": "robot", "fault": "protective_stop", "call": 1}])
 
     async def go():
         robot = await _ready(twins)
