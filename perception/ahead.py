@@ -2,19 +2,21 @@
 
 The frame matcher (perception.detect) works through a frame's segments one at a time, and what
 it does is mostly short numpy steps that hold the GIL: two threads matching two segments at once
-were 1.06-1.16x as fast as one. The first match of each of the frame's clusters, though, depends
-on nothing the matcher learns on the way, so a worker process can do those while the matcher is
-busy elsewhere: it takes the tasks from the back of the frame's queue, the matcher works from the
-front, and each task is done once, by whichever of them takes it first. The matcher uses the
-worker's result where the worker took the task (waiting for it if need be: it has a head start),
-and does the task itself where the worker has not started it.
+were 1.06-1.16x as fast as one. A queued segment's first match, though, depends on nothing the
+matcher learns on the way, only on the frame and on where the other segments lie; so does what
+comes next for a rejected segment on time of flight, its fit through the smear. So a worker
+process does those while the matcher is busy elsewhere: it takes each batch of queued segments
+from the back, the matcher works from the front, and each task is done once, by whichever of
+them takes it first. The matcher uses the worker's result where the worker took the task
+(waiting for it if need be: it has a head start), and does the task itself where the worker has
+not started it.
 
-What crosses between the processes: the frame's task arguments once (pickled by the queue's
-feeder thread, so the matcher does not wait for the worker to read them), and each result as
-bytes in which the part models are named by their index, not copied (the worker loaded the same
-models at start; `PartModel` identity is what the matcher compares). A worker that dies or fails
-a task costs nothing but time: the matcher does that task itself, and once the worker is gone,
-every task.
+What crosses between the processes: the frame's arguments once and each batch's (pickled by the
+queue's feeder thread, so the matcher does not wait for the worker to read them), and each
+result as bytes in which the part models are named by their index, not copied (the worker
+loaded the same models at start; `PartModel` identity is what the matcher compares). A worker
+that dies or fails a task costs nothing but time: the matcher does that task itself, and once
+the worker is gone, every task.
 """
 
 from __future__ import annotations
@@ -128,8 +130,9 @@ class AheadWorker:
     """One worker process for a set of prepared models; see the module doc.
 
     begin_frame() with what every task of the frame needs, offer() tasks as they come up, take()
-    each task's result before doing it (None: do it yourself), end_frame() when done. The worker starts at once and prepares its own copy of the models
-    (about a second); tasks offered before it is ready are simply done by the matcher.
+    each task's result before doing it (None: do it yourself), end_frame() when done. The worker
+    starts at once and prepares its own copy of the models (a few seconds; wait_ready() waits for
+    that); tasks offered before it is ready are simply done by the matcher.
     """
 
     def __init__(self, models: Sequence[PartModel]):
