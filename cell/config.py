@@ -277,7 +277,7 @@ class Perception(Model):
     seed: int = 0
     cache_dir: str = ".cache/cellctl/models"
     # a second process matches a cluttered frame's segments ahead of the first (perception.ahead):
-    # the same detections, 8-14 % sooner on cluttered frames; nothing gained on one part a frame
+    # the same detections, about 9 % sooner on cluttered frames; nothing gained on one part a frame
     second_process: bool = False
 
 

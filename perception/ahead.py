@@ -194,7 +194,7 @@ class AheadWorker:
 
     def take(self, i: int):
         """The worker's result of task i, or None where the matcher is to do it (the worker has
-        not started it, failed it, or is gone). Called at most once per task."""
+        not started it, failed it, or is gone; or the matcher asked for it before)."""
         if not self._offered or not 0 <= i < SLOTS or self._proc is None:
             return None
         with self._lock:

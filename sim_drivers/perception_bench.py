@@ -33,8 +33,8 @@ JSON report (``cell bench perception --json``), top level: ``profile``, ``scenes
 ``single_scenes``, ``clutter_scenes``, ``seed``, ``second_process`` (whether perception.ahead's
 worker matched segments ahead: then the per-stage times add up both processes' work, while
 ``ms_per_part`` stays wall time), ``models``, ``model_prep_ms`` (once, not in the per-part
-times; with the second process, its preparation too), ``wall_s``, ``criteria``, ``speedup_vs_baseline`` (baseline median ms per part /
-cellctl's), ``failures`` (up to 200 records per method: method, scene kind and index, part,
+times; with the second process, its preparation too), ``wall_s``, ``criteria``,
+``speedup_vs_baseline`` (baseline median ms per part / cellctl's), ``failures`` (up to 200 records per method: method, scene kind and index, part,
 outcome, errors, the pipeline's rejection reasons), and ``methods``: per method (``cellctl``,
 ``baseline``) ``parts``, ``success_rate``, ``accepted_wrong_rate``, ``rejected_rate``,
 ``false_positives``, ``distractors_accepted``, ``rejected_truth_unsupported_rate`` (cellctl: the
@@ -560,8 +560,10 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
     models = _Models(config.specs, config.cache_dir)
     prepare_models(models.models)
     ahead = AheadWorker(models.models) if config.second_process else None
-    if ahead is not None:
-        ahead.wait_ready()
+    if ahead is not None and not ahead.wait_ready():
+        log.warning("the second process did not start; the bench runs in one")
+        ahead.close()
+        ahead = None  # (and the report says so: second_process false)
     model_ms = (time.perf_counter() - t_models) * 1e3
     try:
         return _run_scenes(config, models, model_ms, ahead, progress)
