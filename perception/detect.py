@@ -593,7 +593,14 @@ def _disambiguate(best, segment, depth, camera, T_base_camera, params, plane, no
         # a half turn the camera sees alike replaces the pose only when the data prefer it by far: a
         # stepped block on time of flight was accepted half turned at 0.927 against the truth's 0.916
         margin = VIEW_TWIN_MARGIN if make is seen_alike else AMBIGUITY_MARGIN
-        if twin.verdict.accepted and twin.quality > best.quality + margin:
+        # the returns where the twin differs are asked only about a near-symmetric twin: one the
+        # camera sees alike differs in under a tenth of the pixels, and there the prediction's own
+        # errors decide (a stepped block on time of flight, scene 188, favoured half turned)
+        frame = None if make is seen_alike else _evidence_frame(depth, camera, T_base_camera, plane, noise)
+        favoured = _favoured(best, twin, margin, frame, blocked)
+        if favoured is best:
+            continue
+        if favoured is twin:
             best = twin  # its twins are checked in turn below (a group: the loop sees them all)
             continue
         # a twin the depth explains as well is a rival even when a limit rejects it: a chamfered
@@ -605,6 +612,36 @@ def _disambiguate(best, segment, depth, camera, T_base_camera, params, plane, no
         ambiguous = verify.Verdict(False, reason, dict(best.verdict.scores), best.verdict.rendering)
         return Candidate(best.model, best.T_base_part, ambiguous, best.source, best.refinement), twins
     return best, twins
+
+
+def _evidence_frame(depth, camera, T_base_camera, plane, noise) -> smear.Frame | None:
+    """The frame smear.evidence compares predictions in (None without a measured noise or belt)."""
+    if noise is None or noise.depth_mm <= 0 or plane is None:
+        return None
+    return smear.Frame(depth, camera, T_base_camera, plane, noise.depth_mm, noise.edge_band_px)
+
+
+def _favoured(best: Candidate, twin: Candidate, margin: float, frame: smear.Frame | None,
+              blocked: np.ndarray | None) -> Candidate | None:
+    """Of a pose and a twin that verifies about as well, the one the data favour, or None.
+
+    With a frame, where the two predictions differ (a chamfered corner here or there) the returns
+    decide when their likelihood ratio is decisive (smear.evidence) and verification does not say
+    otherwise: the favoured one must verify, and the pose is not kept against a twin that verified
+    better by more than the margin. Else the twin replaces the pose only if it verified better by
+    the margin.
+    """
+    if frame is not None:
+        told = smear.evidence(best.model, best.T_base_part, twin.T_base_part, frame, blocked)
+        if told.decisive and told.nats > 0 and best.verdict.accepted and twin.quality <= best.quality + margin:
+            return best
+        if told.decisive and told.nats < 0 and twin.verdict.accepted:
+            return twin
+        if told.decisive:
+            return None  # the returns and the verification disagree: neither is trusted
+    if twin.verdict.accepted and twin.quality > best.quality + margin:
+        return twin
+    return None
 
 
 def match_segment(

@@ -511,6 +511,7 @@ def polish(
     T_base_part: np.ndarray,
     frame: Frame,
     blocked: np.ndarray | None = None,
+    tall_only: bool = True,
 ) -> SmearFit | None:
     """A pose the normal path accepted, fitted once more through the smear (shift across the belt,
     turn about its normal, blur width; height and tilt from the face it lies on). None where this
@@ -524,20 +525,22 @@ def polish(
     polish brought them to 0.04-0.27 deg and 0.04-0.54 mm: the prediction through the blur uses
     every return the step smears, the outline only the crossing."""
     sigma0 = first_sigma_px(frame.edge_band_px)
-    scene = _scene_for(model, T_base_part, frame, sigma0, blocked)
+    scene = _scene_for(model, T_base_part, frame, sigma0, blocked, tall_only)
     if scene is None:
         return None
     return fit(model, T_base_part, scene, sigma0)
 
 
-def _scene_for(model: PartModel, T: np.ndarray, frame: Frame, sigma0: float, blocked) -> _Scene | None:
-    """The window around the model at T, or None if the part is not one this path can judge."""
+def _scene_for(model: PartModel, T: np.ndarray, frame: Frame, sigma0: float, blocked,
+               tall_only: bool = True) -> _Scene | None:
+    """The window around the model at T, or None if the part is not one this path can judge
+    (too little of it tall, unless not tall_only; or out of the image)."""
     window = window_for(model, T, frame.camera, frame.T_base_camera, sigma0)
     if window is None:
         return None
     scene = _Scene(frame.depth, frame.camera, frame.T_base_camera, frame.plane, window, blocked, frame.noise_mm,
                    int(np.ceil(BLUR_REACH_SIGMAS * sigma0)))
-    return scene if tall_pixels(model, T, scene) >= MIN_TALL_PIXELS else None
+    return scene if not tall_only or tall_pixels(model, T, scene) >= MIN_TALL_PIXELS else None
 
 
 def _twins(model: PartModel, f: SmearFit, scene: _Scene, sigma0: float) -> list[tuple[PartModel, SmearFit]]:
@@ -615,3 +618,59 @@ def _distinct(starts: list[tuple[PartModel, np.ndarray]], plane: Plane) -> list[
                    for m, U in out):
             out.append((model, Ts))
     return out
+
+
+# Telling a pose from a twin that verifies about as well (detect._disambiguate). The verification
+# scores count inliers over the whole part, and a chamfered corner is a few percent of it: on time
+# of flight a chamfered plate and a turned twin scored within 0.01 of each other in half of 40
+# single scenes, which were rejected as ambiguous. Where the two predictions differ the returns
+# still say which is there: the log-likelihood ratio over those pixels, each through the smear.
+# Measured on those scenes (and 30 each of stereo and structured light, seed 0), the pose nearer
+# the truth was ahead by 194-284 nats on time of flight (0.21-0.45 a differing pixel), ~1070 on
+# stereo and ~2100 on structured light; where neither pose was the truth, |ratio| <= 26 nats
+# (<= 0.03 a pixel). A decision needs both margins:
+DECISIVE_NATS = 75.0
+DECISIVE_NATS_PER_PIXEL = 0.12
+DIFFERS_SIGMAS = 0.2  # predictions closer than this (in noise sigmas) do not tell the poses apart
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """How much better pose a explains the returns than pose b: the log-likelihood ratio (nats,
+    positive for a) over the `pixels` where their predictions differ."""
+
+    nats: float
+    pixels: int
+
+    @property
+    def decisive(self) -> bool:
+        return abs(self.nats) >= max(DECISIVE_NATS, DECISIVE_NATS_PER_PIXEL * self.pixels)
+
+
+def _neg_log_likelihood(r: np.ndarray, noise_mm: float) -> np.ndarray:
+    """Per return, up to a constant: Gaussian near zero (r^2 / 2 sigma^2), a Student-t tail so
+    that a flying pixel or a dropout's neighbour costs a few nats, not hundreds."""
+    return np.log1p(0.5 * (r / noise_mm) ** 2)
+
+
+def evidence(model: PartModel, T_a: np.ndarray, T_b: np.ndarray, frame: Frame,
+             blocked: np.ndarray | None = None) -> Evidence:
+    """Which of two poses of one model the returns favour, each predicted as this path predicts
+    a part (over the belt, blurred by the frame's first smear width), compared on the pixels
+    where the two predictions differ. Works on any sensor: a sharp one's blur is a pixel."""
+    sigma0 = first_sigma_px(frame.edge_band_px)
+    windows = [window_for(model, T, frame.camera, frame.T_base_camera, sigma0) for T in (T_a, T_b)]
+    if None in windows:
+        return Evidence(0.0, 0)
+    a, b = windows
+    window = Window(min(a.u0, b.u0), min(a.v0, b.v0), max(a.u1, b.u1), max(a.v1, b.v1))
+    scene = _Scene(frame.depth, frame.camera, frame.T_base_camera, frame.plane, window, blocked, frame.noise_mm,
+                   int(np.ceil(BLUR_REACH_SIGMAS * sigma0)))
+    sharp_a, sharp_b = scene.unblurred(model, T_a), scene.unblurred(model, T_b)
+    pred_a, pred_b = scene.blurred(sharp_a, sigma0), scene.blurred(sharp_b, sigma0)
+    telling = ((scene.compared(sharp_a) | scene.compared(sharp_b))
+               & (np.abs(pred_a - pred_b) > DIFFERS_SIGMAS * frame.noise_mm))
+    observed = scene.observed[telling]
+    nats = np.sum(_neg_log_likelihood(observed - pred_b[telling], frame.noise_mm)
+                  - _neg_log_likelihood(observed - pred_a[telling], frame.noise_mm))
+    return Evidence(float(nats), int(telling.sum()))

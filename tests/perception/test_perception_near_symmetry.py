@@ -94,13 +94,25 @@ def test_hidden_corners_are_rejected_as_ambiguous_never_turned(plate):
     assert any(o.startswith("ambiguous") for o in outcomes), outcomes
 
 
-def test_a_twin_the_depth_explains_as_well_makes_the_pose_ambiguous_even_if_a_limit_rejects_it(model_cache, plate):
+def test_a_twin_the_depth_explains_as_well_makes_the_pose_ambiguous_even_if_a_limit_rejects_it(model_cache, plate,
+                                                                                                monkeypatch):
     """Time of flight smears the chamfer into the belt. In this cluttered bench scene the plate's
-    flipped pose verified, and its true twin explained the depth as well (quality 0.94 against
-    0.93) but missed the outline limit by a hundredth of a millimetre: that twin is a rival all
-    the same, and the pose is rejected as ambiguous instead of accepted flipped."""
+    flipped pose verified, and its twins explained the depth as well (quality 0.94 against 0.93,
+    one of them missing the outline limit by a hundredth of a millimetre) with nothing in the
+    returns to choose between them: that pose is judged ambiguous instead of accepted flipped (the
+    plate is found the right way round later, from another piece of its segment)."""
+    from perception import detect as D
     from sim_drivers import perception_bench as pb
 
+    judged = []
+
+    def recorded(best, *args):
+        told, twins = disambiguate(best, *args)
+        judged.append(told.verdict.reason)
+        return told, twins
+
+    disambiguate = D._disambiguate
+    monkeypatch.setattr(D, "_disambiguate", recorded)
     holder = pb._Models((plate.spec,), model_cache)
     scene = pb.make_scene(5, "clutter", holder, "tof", 0)
     result = detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, pb.DETECT_PARAMS,
@@ -108,7 +120,103 @@ def test_a_twin_the_depth_explains_as_well_makes_the_pose_ambiguous_even_if_a_li
     outcomes = [o for _, o, _ in pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections],
                                                    holder)["per_part"]]
     assert "accepted_wrong" not in outcomes, outcomes
-    assert any(r.reason.startswith("ambiguous") for r in result.rejections)
+    assert any(r.startswith("ambiguous") for r in judged), judged
+
+
+def _tof_frame(plate, model_cache, index: int, seed: int, hide_corners: bool = False):
+    """A single time-of-flight bench scene of the plate: its true pose and the frame as
+    perception.smear takes it (noise and edge band as the frame shows them)."""
+    from perception import smear
+    from sim_drivers import perception_bench as pb
+
+    holder = pb._Models((plate.spec,), model_cache)
+    scene = pb.make_scene(index, "single", holder, "tof", seed)
+    T = scene.parts[0].T_base_object
+    depth = np.array(scene.depth, dtype=np.float64)
+    if hide_corners:
+        vv, uu = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
+        for u, v in project(transform_points(np.linalg.inv(pb.T_BASE_CAMERA) @ T, _corners(plate)), pb.CAMERA):
+            depth[np.hypot(uu - u, vv - v) < 24] = np.nan
+    seg = segment_scene(scene.points_camera, depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT,
+                        OVERSIZE_RATIO * plate.diameter)
+    return T, smear.Frame(depth, pb.CAMERA, pb.T_BASE_CAMERA, seg.plane, seg.noise.depth_mm, seg.noise.edge_band_px)
+
+
+# The half turns about the plate's axes through its bounding-box centre (the part origin): each
+# maps the outline onto itself but for the chamfered corner. (near_symmetries' own are fitted to
+# the whole mesh, and shift the outline up to 0.9 mm: the returns along every edge tell those.)
+HALF_TURNS = [np.diag([*d, 1.0]) for d in ([-1.0, -1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0])]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_where_a_twin_differs_the_returns_tell_the_plate_from_it_on_time_of_flight(plate, model_cache, seed):
+    """Time of flight smears the chamfer into the belt: the plate and a turned twin verified within
+    0.01 of each other in half of 40 single scenes. Compared where their predictions differ, the
+    returns favour the truth decisively over each twin, and each twin put first decisively less."""
+    from perception import smear
+
+    for index in (1, 8):
+        T, frame = _tof_frame(plate, model_cache, index, seed)
+        for S in HALF_TURNS:
+            for_truth, for_twin = smear.evidence(plate, T, T @ S, frame), smear.evidence(plate, T @ S, T, frame)
+            assert for_truth.decisive and for_truth.nats > 0, (index, for_truth)
+            assert for_twin.decisive and for_twin.nats < 0, (index, for_twin)
+            assert np.isclose(for_truth.nats, -for_twin.nats) and for_truth.pixels == for_twin.pixels
+
+
+def test_with_the_corners_unseen_the_returns_do_not_decide(plate, model_cache):
+    """No returns around the four corners: nothing tells the twins apart, and the ratio says so."""
+    from perception import smear
+
+    T, frame = _tof_frame(plate, model_cache, 1, 0, hide_corners=True)
+    for S in HALF_TURNS:
+        told = smear.evidence(plate, T, T @ S, frame)
+        assert not told.decisive, told
+
+
+def test_on_time_of_flight_the_plate_is_found_the_right_way_round_or_rejected(plate, model_cache):
+    """Over three seeds' single scenes the plate is found in most (it was 15 % of 40 while twins were
+    told apart by the verification's quality alone), and never accepted turned or off."""
+    from sim_drivers import perception_bench as pb
+
+    holder = pb._Models((plate.spec,), model_cache)
+    outcomes = []
+    for seed in (0, 1, 2):
+        for index in range(4):
+            scene = pb.make_scene(index, "single", holder, "tof", seed)
+            params = DetectParams(**{**pb.DETECT_PARAMS.__dict__, "seed": seed})
+            result = detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, params,
+                            expected_plane=pb.BELT)
+            dets = [(d.part_name, d.T_base_part) for d in result.detections]
+            outcomes.append(pb.score_scene(scene, dets, holder)["per_part"][0][1])
+    assert "accepted_wrong" not in outcomes, outcomes
+    assert outcomes.count("success") >= 6, outcomes
+
+
+@pytest.mark.parametrize(("seed", "index", "others_found"), [(0, 6, True), (0, 10, False), (1, 6, True)])
+def test_in_time_of_flight_clutter_a_plate_the_fit_holds_loosely_is_not_accepted(plate, model_cache, seed, index,
+                                                                                  others_found):
+    """Told from its twins by the returns, a plate touching its neighbours in time-of-flight clutter
+    was accepted the right way round but 1.16-1.45 deg off, its fit's own rotation sigma
+    0.132-0.138 deg (under the 0.15 limit then; the other plates of 40 such frames held at most
+    0.11). At 0.12 it is rejected (in two of the frames, other plates are still found)."""
+    from sim_drivers import perception_bench as pb
+
+    holder = pb._Models((plate.spec,), model_cache)
+    scene = pb.make_scene(index, "clutter", holder, "tof", seed)
+
+    def outcomes(max_rotation_sigma_deg: float) -> list[str]:
+        params = DetectParams(**{**pb.DETECT_PARAMS.__dict__, "seed": seed,
+                                 "max_rotation_sigma_deg": max_rotation_sigma_deg})
+        result = detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, params,
+                        expected_plane=pb.BELT)
+        dets = [(d.part_name, d.T_base_part) for d in result.detections]
+        return [o for _, o, _ in pb.score_scene(scene, dets, holder)["per_part"]]
+
+    assert "accepted_wrong" in outcomes(0.15), "precondition: a plate accepted off at the old limit"
+    found = outcomes(DetectParams.max_rotation_sigma_deg)
+    assert "accepted_wrong" not in found, found
+    assert ("success" in found) == others_found, found
 
 
 STEPPED_BLOCK = PARTS / "meshes" / "stepped_block_70x45x35.stl"
