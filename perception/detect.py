@@ -428,6 +428,13 @@ NOISE_RMSE_SIGMAS = 3.2  # segment rmse allowed up to 3.2 sigma of a surface poi
 NOISY_EDGE_ERROR_SIGMAS = 0.47  # silhouette error limit 0.7 mm at 1.5 mm noise
 NOISY_COVERAGE_GATE_SIGMAS = 1.33  # an outline sample is covered by an edge within 2 mm
 NOISY_MIN_COVERAGE = 0.6
+# The fit's rotation sigma is more optimistic above NOISY_SENSOR_MM, where the fit's points are
+# block averages and the smear correlates the outline: at the 0.15 deg of DetectParams, chamfered
+# plates in time-of-flight clutter were accepted 1.16-1.45 deg off holding 0.132-0.138 (seeds 0-1,
+# 40 frames; the rest of them at most 0.11). No demo part in 200 single and 150 cluttered
+# time-of-flight frames is lost at 0.12. (Not everywhere: on stereo a thin Z bracket's poses,
+# 0.13 deg off at p95, hold 0.12-0.15, and 0.12 rejected 14 % of 200 single scenes more.)
+NOISY_ROTATION_SIGMA_DEG = 0.12
 SUPPORT_GAP_SIGMAS = 1.0  # the support gap allowed grows to 1 sigma of the depth noise
 REST_TILT_DEG_PER_MM = 0.3  # tilt allowed per mm of depth noise on top of the param
 # A normal from the depth scatters by ~8 deg per mm of noise (median; measured 0.4 deg at 0.05 mm,
@@ -466,7 +473,8 @@ def frame_limits(params: DetectParams, noise: SensorNoise | None = None) -> veri
         edge_band_px=noise.edge_band_px,
         rmse_floor_mm=NOISE_RMSE_SIGMAS * noise.surface_mm,
         max_support_gap_mm=max(params.max_support_gap_mm, SUPPORT_GAP_SIGMAS * noise.depth_mm),
-        max_rotation_sigma_deg=params.max_rotation_sigma_deg,
+        max_rotation_sigma_deg=(min(params.max_rotation_sigma_deg, NOISY_ROTATION_SIGMA_DEG)
+                                if noise.depth_mm > NOISY_SENSOR_MM else params.max_rotation_sigma_deg),
         max_rest_tilt_deg=params.max_rest_tilt_deg + REST_TILT_DEG_PER_MM * noise.depth_mm,
         normal_limit_deg=max(MIN_NORMAL_LIMIT_DEG, NORMAL_DEG_PER_MM * noise.depth_mm),
     )

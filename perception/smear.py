@@ -91,6 +91,12 @@ MAX_SEE_THROUGH = 0.02
 MAX_RMSE_SIGMAS = 1.5  # inlier rmse over the depth noise (true poses: 1.16-1.23)
 MIN_COMPARED_PIXELS = 300
 MAX_TRUNCATION = 0.02  # share of the model outside the image (as verify.Limits)
+# ... and the prediction must explain most of the segment it was matched on: the fits within 1 mm
+# / 1 deg of a true pose explained 0.885-0.993 of their segments' returns (time-of-flight clutter,
+# seed 0: 40 frames of demo parts, 50 of a thin Z bracket), the two Z brackets accepted on a
+# distractor and a neighbour 0.74. One that explains less is carved at its silhouette instead
+# (detect._FrameMatcher._carve_by_smeared), and judged again on that piece.
+MIN_FITNESS = 0.85
 AMBIGUITY_MARGIN = 0.02  # inlier ratio another pose must come within to make the pose ambiguous
 SOURCE = "smeared"
 
@@ -412,6 +418,8 @@ def judge(scores: dict[str, float], noise_mm: float) -> list[str]:
         failures.append(f"smeared see-through {scores['smear_see_through']:.3f} > {MAX_SEE_THROUGH:.2f}")
     if scores["smear_rmse_mm"] > MAX_RMSE_SIGMAS * noise_mm:
         failures.append(f"smeared rmse {scores['smear_rmse_mm']:.2f} mm > {MAX_RMSE_SIGMAS * noise_mm:.2f} mm")
+    if scores.get("fitness", 1.0) < MIN_FITNESS:
+        failures.append(f"smeared fitness {scores['fitness']:.2f} < {MIN_FITNESS:.2f}")  # its segment explained
     if scores.get("truncation", 0.0) > MAX_TRUNCATION:
         failures.append(f"truncated at the image border {scores['truncation']:.2f} > {MAX_TRUNCATION:.2f}")
     if scores["smear_shift_mm"] > MAX_SHIFT_MM:
@@ -557,7 +565,12 @@ def _twins(model: PartModel, f: SmearFit, scene: _Scene, sigma0: float) -> list[
         # and the turn back from the twin's own fit: a poor fit of the part (0.70 of the returns
         # explained) had its half turn fitted well (0.98), and the part itself, half turned from
         # there, explained the returns as well
-        back = _fitted_both_ways(model, half_turned_on_belt(model, twin.T_base_part, scene.plane), scene, sigma0)
+        # (through the pivot the camera sees alike from there, as the twin was turned)
+        back_start = seen_alike_half_turn(model, twin.T_base_part, scene.plane, scene.camera, scene.T_base_camera,
+                                          CAUCHY_SIGMAS * scene.noise_mm)
+        if back_start is None:
+            back_start = half_turned_on_belt(model, twin.T_base_part, scene.plane)
+        back = _fitted_both_ways(model, back_start, scene, sigma0)
         twins += [(model, twin), (model, back)]
     return twins
 

@@ -107,10 +107,9 @@ class DetectParams:
     # a part rests on the belt: its lowest point within this of the fitted plane (inf: not checked)
     max_support_gap_mm: float = 0.5
     # the fit's own 1-sigma rotation uncertainty (from its normal matrix, ~5-10x optimistic as the
-    # noise is correlated): a pose the data holds this loosely slid along a weak direction. At
-    # 0.15, chamfered plates in time-of-flight clutter were accepted 1.16-1.45 deg off at
-    # 0.132-0.138 (seeds 0-1, 40 frames; the rest of them at most 0.11): 0.12 is 1 deg at 8x
-    max_rotation_sigma_deg: float = 0.12
+    # noise is correlated): a pose the data holds this loosely slid along a weak direction (on a
+    # noisy sensor at most perception.detect.NOISY_ROTATION_SIGMA_DEG)
+    max_rotation_sigma_deg: float = 0.15
     # and lies flat on one of its faces: tilt from the nearest (plus 0.3 deg per mm of noise)
     max_rest_tilt_deg: float = 0.5
     # the fine fit holds the rest facet's contact points on the belt with this 1-sigma (0: off)

@@ -566,32 +566,46 @@ SAME_TURN_MM, SAME_TURN_DEG = 1.0, 1.0  # a half turn this close to the pose is 
 NEAR_TWIN_REACH_MM, NEAR_TWIN_REACH_DEG = 5.0, 5.0  # ... this close to a near-symmetric twin's start, that twin
 
 
+TOP_BAND_MM = 1.0  # the model's top: its vertices within this of its highest above the belt
+
+
 def seen_alike_half_turn(model: PartModel, T_base_part: np.ndarray, plane: Plane, camera: Camera,
                          T_base_camera: np.ndarray, tolerance_mm: float) -> np.ndarray | None:
     """The pose's half turn on the belt (half_turned_on_belt) where it is a twin to try: not the pose
     itself under a declared symmetry, not a near-symmetric twin's start (tried as that twin: a
     chamfered plate's half turn is its turn about z), and seen alike by the camera (rendered_alike).
-    None otherwise. The cheap tests go first: the rendering is only for what is left."""
-    turned = half_turned_on_belt(model, T_base_part, plane)
+    None otherwise. The cheap tests go first: the rendering is only for what is left.
+
+    Turned through the centre of its footprint first, then through the centre of its top: a Z
+    bracket standing on its foot shows a camera its top flange, 22 mm above a foot the noise of
+    time of flight hides; turned through its footprint the flange lands where the foot was, turned
+    through the flange's own centre only the foot moves (accepted so, 23 mm off, in 2 of 50 frames)."""
     group = model.symmetry_group
-    if same_pose(turned, T_base_part, group, SAME_TURN_MM, SAME_TURN_DEG):
-        return None
-    if any(same_pose(turned, T_base_part @ S, group, NEAR_TWIN_REACH_MM, NEAR_TWIN_REACH_DEG)
-           for S in near_symmetries(model)):
-        return None
-    return turned if rendered_alike(model, T_base_part, turned, camera, T_base_camera, tolerance_mm) else None
+    for about_top in (False, True):
+        turned = half_turned_on_belt(model, T_base_part, plane, about_top)
+        if same_pose(turned, T_base_part, group, SAME_TURN_MM, SAME_TURN_DEG):
+            continue
+        if any(same_pose(turned, T_base_part @ S, group, NEAR_TWIN_REACH_MM, NEAR_TWIN_REACH_DEG)
+               for S in near_symmetries(model)):
+            continue
+        if rendered_alike(model, T_base_part, turned, camera, T_base_camera, tolerance_mm, plane):
+            return turned
+    return None
 
 
-def half_turned_on_belt(model: PartModel, T_base_part: np.ndarray, plane: Plane) -> np.ndarray:
+def half_turned_on_belt(model: PartModel, T_base_part: np.ndarray, plane: Plane, about_top: bool = False) -> np.ndarray:
     """The pose turned half about the belt normal through the area centroid of its footprint (the
-    convex hull of the model seen along the normal): where a footprint is centrally symmetric, it
-    maps onto itself."""
+    convex hull of the model seen along the normal; about_top: of its top, the vertices within
+    TOP_BAND_MM of its highest): where that outline is centrally symmetric, it maps onto itself."""
     verts = transform_points(T_base_part, np.asarray(model.vertices))
+    if about_top:
+        height = plane.signed_distance(verts)
+        verts = verts[height >= height.max() - TOP_BAND_MM]
     T_base_plane = plane_frame(plane, verts.mean(axis=0))
     xy = transform_points(invert(T_base_plane), verts)[:, :2]
     try:
         hull = xy[ConvexHull(xy).vertices]
-    except QhullError:  # a footprint with no area (a mesh of one flat face, on edge): nothing turns
+    except (QhullError, ValueError):  # an outline with no area (a mesh of one flat face, on edge): nothing turns
         return T_base_part
     x, y = hull[:, 0], hull[:, 1]
     cross = x * np.roll(y, -1) - np.roll(x, -1) * y
@@ -603,9 +617,10 @@ def half_turned_on_belt(model: PartModel, T_base_part: np.ndarray, plane: Plane)
 
 
 def rendered_alike(model: PartModel, T_a: np.ndarray, T_b: np.ndarray, camera: Camera, T_base_camera: np.ndarray,
-                    tolerance_mm: float) -> bool:
+                    tolerance_mm: float, plane: Plane | None = None) -> bool:
     """Do the two poses look the same to the camera: their depths within tolerance_mm over all but
-    VIEW_TWIN_DIFFERS of the pixels either hits?"""
+    VIEW_TWIN_DIFFERS of the pixels either hits? With the belt (plane), each is seen over it: a
+    pixel one pose misses shows the belt, so a foot within the tolerance of it looks like the belt."""
     T_camera_base = invert(T_base_camera)
     a, b = (render_model(model, T_camera_base @ T, camera, incidence=False) for T in (T_a, T_b))
     if not a.depth.size or not b.depth.size:
@@ -617,6 +632,9 @@ def rendered_alike(model: PartModel, T_a: np.ndarray, T_b: np.ndarray, camera: C
     for r, d in ((a, da), (b, db)):
         d[r.v0 - v0 : r.v0 - v0 + r.depth.shape[0], r.u0 - u0 : r.u0 - u0 + r.depth.shape[1]] = r.depth
     hit = np.isfinite(da) | np.isfinite(db)
+    if plane is not None:
+        belt = plane_depth(plane_in_camera(plane, T_base_camera), camera, u0, v0, da.shape)
+        da, db = np.minimum(da, belt), np.minimum(db, belt)
     with np.errstate(invalid="ignore"):
         differ = hit & ~(np.abs(da - db) <= tolerance_mm)
     return np.count_nonzero(differ) <= VIEW_TWIN_DIFFERS * np.count_nonzero(hit)

@@ -82,9 +82,27 @@ def stepped_block() -> trimesh.Trimesh:
     with a tall and a low top, of another character than the plates and the thin-flanged bracket
     (an untuned part: benched from the bare mesh, --mesh, with no recipe)."""
     profile = np.array([(-35, 0), (35, 0), (35, 35), (5, 35), (5, 15), (-35, 15)], dtype=float)
-    n = len(profile)
-    verts = np.vstack([np.c_[profile[:, 0], np.full(n, y), profile[:, 1]] for y in (-22.5, 22.5)])
     cap = [(0, 1, 4), (0, 4, 5), (1, 2, 3), (1, 3, 4)]  # the L as two convex quads sharing 1-4
+    return _prism_along_y(profile, cap, 45.0)
+
+
+def z_bracket() -> trimesh.Trimesh:
+    """A sheet-metal Z bracket, 3 mm thick: a 30 mm foot, a 25 mm web, a 20 mm top flange (47 mm in
+    all along x), 40 mm deep along y; origin at its bounding-box centre. Thin faces everywhere (a
+    3 mm edge is 5 pixels at the bench's 600 mm), and the flanges' lengths differ, so no half turn
+    maps it onto itself: made late as an untuned part, benched from the bare mesh (--mesh)."""
+    t = 3.0
+    profile = np.array([(0, 0), (30, 0), (30, 25 - t), (47, 25 - t), (47, 25), (30 - t, 25), (30 - t, t), (0, t)],
+                       dtype=float)
+    # the Z as six triangles between its own corners (counter-clockwise in x-z)
+    cap = [(0, 1, 6), (0, 6, 7), (1, 2, 6), (2, 5, 6), (2, 3, 4), (2, 4, 5)]
+    return _prism_along_y(profile, cap, 40.0)
+
+
+def _prism_along_y(profile: np.ndarray, cap: list[tuple[int, int, int]], depth: float) -> trimesh.Trimesh:
+    """The x-z profile (triangulated by cap) extruded along y over depth, centred on its bounding box."""
+    n = len(profile)
+    verts = np.vstack([np.c_[profile[:, 0], np.full(n, y), profile[:, 1]] for y in (-depth / 2, depth / 2)])
     faces = cap + [(a + n, c + n, b + n) for a, b, c in cap]
     for i in range(n):
         j = (i + 1) % n
@@ -102,6 +120,7 @@ def main() -> None:
         ("l_bracket_80x50x40", l_bracket),
         ("chamfered_plate_80x60x4", chamfered_plate),
         ("stepped_block_70x45x35", stepped_block),
+        ("z_bracket_47x40x25", z_bracket),
     ):
         mesh = make()
         assert mesh.is_watertight, name

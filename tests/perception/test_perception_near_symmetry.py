@@ -194,27 +194,30 @@ def test_on_time_of_flight_the_plate_is_found_the_right_way_round_or_rejected(pl
 
 
 @pytest.mark.parametrize(("seed", "index", "others_found"), [(0, 6, True), (0, 10, False), (1, 6, True)])
-def test_in_time_of_flight_clutter_a_plate_the_fit_holds_loosely_is_not_accepted(plate, model_cache, seed, index,
-                                                                                  others_found):
+def test_in_time_of_flight_clutter_a_plate_the_fit_holds_loosely_is_not_accepted(plate, model_cache, monkeypatch,
+                                                                                  seed, index, others_found):
     """Told from its twins by the returns, a plate touching its neighbours in time-of-flight clutter
     was accepted the right way round but 1.16-1.45 deg off, its fit's own rotation sigma
-    0.132-0.138 deg (under the 0.15 limit then; the other plates of 40 such frames held at most
-    0.11). At 0.12 it is rejected (in two of the frames, other plates are still found)."""
+    0.132-0.138 deg (under the 0.15 limit of a fine sensor; the other plates of 40 such frames held
+    at most 0.11). Above 1 mm of noise the limit is 0.12, and it is rejected (in two of the
+    frames, other plates are still found)."""
+    from perception import detect as D
     from sim_drivers import perception_bench as pb
 
     holder = pb._Models((plate.spec,), model_cache)
     scene = pb.make_scene(index, "clutter", holder, "tof", seed)
+    params = DetectParams(**{**pb.DETECT_PARAMS.__dict__, "seed": seed})
 
-    def outcomes(max_rotation_sigma_deg: float) -> list[str]:
-        params = DetectParams(**{**pb.DETECT_PARAMS.__dict__, "seed": seed,
-                                 "max_rotation_sigma_deg": max_rotation_sigma_deg})
+    def outcomes() -> list[str]:
         result = detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, params,
                         expected_plane=pb.BELT)
         dets = [(d.part_name, d.T_base_part) for d in result.detections]
         return [o for _, o, _ in pb.score_scene(scene, dets, holder)["per_part"]]
 
-    assert "accepted_wrong" in outcomes(0.15), "precondition: a plate accepted off at the old limit"
-    found = outcomes(DetectParams.max_rotation_sigma_deg)
+    with monkeypatch.context() as m:
+        m.setattr(D, "NOISY_ROTATION_SIGMA_DEG", params.max_rotation_sigma_deg)
+        assert "accepted_wrong" in outcomes(), "precondition: a plate accepted off at the fine sensor's limit"
+    found = outcomes()
     assert "accepted_wrong" not in found, found
     assert ("success" in found) == others_found, found
 
@@ -321,3 +324,80 @@ def test_in_clutter_the_half_turn_seen_alike_is_never_accepted(stepped, monkeypa
         assert "accepted_wrong" in outcomes(), "precondition: a block accepted half turned"
     found = outcomes()
     assert "accepted_wrong" not in found and "success" in found, found
+
+
+Z_BRACKET = PARTS / "meshes" / "z_bracket_47x40x25.stl"
+
+
+@pytest.fixture(scope="module")
+def z_bracket(model_cache):
+    from sim_drivers import perception_bench as pb
+
+    return pb._Models([pb.spec_from_mesh(Z_BRACKET)], model_cache)
+
+
+def _standing_on_its_foot(z_bracket):
+    """The Z bracket on the belt on its 30 mm foot, its 20 mm top flange 22-25 mm up."""
+    z = z_bracket.models[0]
+    return z, pose(rotation_about((0, 0, 1), 0.4), (450.0, 0.0, -float(np.asarray(z.vertices)[:, 2].min())))
+
+
+def test_a_part_standing_on_a_low_foot_is_turned_about_its_top(z_bracket):
+    """Turned through the centre of its footprint, the Z's top flange lands where its foot was; turned
+    through the centre of its top, only the 3 mm foot moves, and seen over the belt it looks alike
+    within time of flight's tolerance (4.5 mm), not within a fine sensor's (1.5 mm)."""
+    from perception.types import Plane
+    from perception.verify import half_turned_on_belt, rendered_alike, seen_alike_half_turn
+
+    z, T = _standing_on_its_foot(z_bracket)
+    belt = Plane(np.array([0.0, 0.0, 1.0]), 0.0)
+    about_top = half_turned_on_belt(z, T, belt, about_top=True)
+    top = transform_points(T, np.asarray(z.vertices))
+    top = top[top[:, 2] > 24.0]
+    turned_top = transform_points(about_top, np.asarray(z.vertices))
+    turned_top = turned_top[turned_top[:, 2] > 24.0]
+    assert np.allclose(np.sort(top[:, :2], axis=0), np.sort(turned_top[:, :2], axis=0), atol=1e-6)
+    assert not rendered_alike(z, T, half_turned_on_belt(z, T, belt), CAMERA, T_BASE_CAMERA, 4.5, belt)
+    assert rendered_alike(z, T, about_top, CAMERA, T_BASE_CAMERA, 4.5, belt)
+    assert not rendered_alike(z, T, about_top, CAMERA, T_BASE_CAMERA, 1.5, belt)
+    assert not rendered_alike(z, T, about_top, CAMERA, T_BASE_CAMERA, 4.5)  # seen without the belt: no foot
+    assert np.allclose(seen_alike_half_turn(z, T, belt, CAMERA, T_BASE_CAMERA, 4.5), about_top)
+    assert seen_alike_half_turn(z, T, belt, CAMERA, T_BASE_CAMERA, 1.5) is None
+
+
+def _footprint_turns_only(m, D):
+    turn = D.verify.half_turned_on_belt
+    m.setattr(D.verify, "half_turned_on_belt", lambda model, T, plane, about_top=False: turn(model, T, plane))
+
+
+def _smeared_fits_need_not_explain_their_segment(m, D):
+    m.setattr(D.smear, "MIN_FITNESS", 0.0)
+
+
+@pytest.mark.parametrize(("index", "weakened"), [(1, _footprint_turns_only),
+                                                 (1, _smeared_fits_need_not_explain_their_segment)])
+def test_an_untuned_thin_bracket_in_time_of_flight_clutter_is_never_accepted_off(z_bracket, monkeypatch, index,
+                                                                                 weakened):
+    """The Z bracket was made late and benched from its bare mesh. In time-of-flight clutter (seed 0)
+    scene 1 accepted it through the smear half turned about its top flange, 23 mm off: its foot is
+    3 mm high, within the noise of the belt, and the footprint's half turn did not look alike.
+    Turned about its top too, the scene accepted one beside a distractor through the smear, its
+    prediction explaining 0.74 of the segment (true poses: at least 0.885)."""
+    from perception import detect as D
+    from sim_drivers import perception_bench as pb
+
+    def scored():
+        scene = pb.make_scene(index, "clutter", z_bracket, "tof", 0)
+        result = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, z_bracket.models,
+                          pb.DETECT_PARAMS, expected_plane=pb.BELT)
+        return pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections], z_bracket)
+
+    with monkeypatch.context() as m:
+        weakened(m, D)
+        before = scored()
+        assert before["false_positives"] or any(o == "accepted_wrong" for _, o, _ in before["per_part"]), \
+            "precondition: a bracket accepted where there is none"
+    after = scored()
+    outcomes = [o for _, o, _ in after["per_part"]]
+    assert after["false_positives"] == 0 and "accepted_wrong" not in outcomes, (after["false_positives"], outcomes)
+    assert outcomes.count("success") >= 3, outcomes

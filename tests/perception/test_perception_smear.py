@@ -266,12 +266,15 @@ def test_a_fit_carved_out_on_a_distractor_must_explain_its_piece(holder):
     explained, the carve's own silhouette) while explaining 0.18 of the piece's pixels: without
     the fitness of the piece it is accepted where there is no part (the precondition). With it,
     no bracket is accepted there and every part is found. (The segment is now trimmed of a part
-    found since before it gets that far, so the trim is left out to reach the carve.)"""
+    found since before it gets that far, so the trim is left out to reach the carve. The smeared
+    judgement now asks for 0.85 of a segment explained itself, which rejects it too: the
+    precondition leaves both guards out.)"""
     scene = pb.make_scene(38, "clutter", holder, "tof", 0)
     with pytest.MonkeyPatch.context() as untrimmed:
         untrimmed.setattr(D._FrameMatcher, "_trimmed", lambda self, work: None)
         with pytest.MonkeyPatch.context() as unguarded_mp:
             unguarded_mp.setattr(D, "_explains_its_piece", lambda found: True)
+            unguarded_mp.setattr(D.smear, "MIN_FITNESS", 0.0)  # the smeared judgement's own guard
             _, unguarded, _ = bench_outcomes(scene, holder)
         result, guarded, outcomes = bench_outcomes(scene, holder)
     assert unguarded["false_positives"] >= 1, "precondition: a phantom bracket without the guard"
@@ -302,6 +305,7 @@ def test_a_part_already_found_is_not_carved_out_again(holder):
         untrimmed.setattr(D._FrameMatcher, "_trimmed", lambda self, work: None)
         with pytest.MonkeyPatch.context() as unchecked:
             unchecked.setattr(D._FrameMatcher, "_carve_by_smeared", carve_unchecked)
+            unchecked.setattr(D.smear, "MIN_FITNESS", 0.0)  # the smeared judgement's own guard (below)
             _, unguarded, _ = bench_outcomes(scene, holder, seed=2)
         _, guarded, outcomes = bench_outcomes(scene, holder, seed=2)
     assert unguarded["false_positives"] >= 1, "precondition: a part found twice without the check"
@@ -385,6 +389,9 @@ def test_a_brackets_pose_the_outline_fit_gets_wrong_is_polished(holder, monkeypa
         (found,) = [d for d in result.detections if d.part_name == BRACKET]
         return found, pose_error(found.T_base_part, truth.T_base_object, holder.by_name[BRACKET].symmetry_group)
 
+    # at the fine sensor's rotation-sigma limit: the noisy sensor's (0.12 deg) rejects seed 2's pose
+    # outright, and the smear then fits the bracket from its starts instead of polishing it
+    monkeypatch.setattr(D, "NOISY_ROTATION_SIGMA_DEG", pb.DETECT_PARAMS.max_rotation_sigma_deg)
     with monkeypatch.context() as m:
         m.setattr(D._FrameMatcher, "_polish_accepted", lambda self: None)
         before, _, _ = bench_outcomes(scene, holder, seed)
