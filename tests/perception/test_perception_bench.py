@@ -172,16 +172,39 @@ def test_the_truth_check_tells_a_missed_part_from_one_the_data_do_not_support(mo
     assert pb._truth_check(unseen, pb.score_scene(unseen, [], low), low, params) == (1, 0)
 
 
+def _corners_unseen(scene: pb.BenchScene, model) -> pb.BenchScene:
+    """The scene with no returns within 13 mm of the part's four top corners (dark spots, say)."""
+    import dataclasses
+
+    from perception.geometry import project
+
+    (part,) = scene.parts
+    v = np.asarray(model.vertices)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    corners = np.array([[x, y, hi[2]] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
+    depth = np.array(scene.depth, dtype=np.float32)
+    vv, uu = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
+    for u, w in project(transform_points(invert(pb.T_BASE_CAMERA) @ part.T_base_object, corners), pb.CAMERA):
+        depth[np.hypot(uu - u, vv - w) < 24] = np.nan
+    ok = np.isfinite(depth)
+    vv, uu = np.nonzero(ok)
+    z = depth[ok].astype(np.float64)
+    points = np.stack([(uu - pb.CAMERA.cx) / pb.CAMERA.fx * z, (vv - pb.CAMERA.cy) / pb.CAMERA.fy * z, z], axis=1)
+    return dataclasses.replace(scene, depth=depth, points_camera=points)
+
+
 def test_the_truth_check_tells_a_part_whose_twin_verifies_as_well(model_cache):
     """A plate with one chamfered corner on time of flight: the 10 mm chamfer is smeared into the
-    belt, so its true pose verifies and so does the pose turned by its near-symmetry. That part
-    is neither missed nor unsupported by the data; it is ambiguous."""
+    belt, and the pose turned by its near-symmetry verifies about as well as the truth. Where the
+    corners show, the returns there tell the truth apart (smear.evidence); with no returns around
+    the corners, that part is neither missed nor unsupported by the data: it is ambiguous."""
     plate = model_spec(load_recipe(REPO / "configs" / "parts" / "extra" / "chamfered_plate_80x60x4.yaml"))
     holder = pb._Models((plate,), model_cache)
-    scene = pb.make_scene(1, "single", holder, "tof", 0)
-    assert pb._truth_check(scene, pb.score_scene(scene, [], holder), holder, pb.DETECT_PARAMS) == (0, 1)
-    seen = pb.make_scene(2, "single", holder, "tof", 0)  # here the chamfer is seen: the truth is told apart
-    assert pb._truth_check(seen, pb.score_scene(seen, [], holder), holder, pb.DETECT_PARAMS) == (0, 0)
+    for index in (1, 2):
+        scene = pb.make_scene(index, "single", holder, "tof", 0)
+        assert pb._truth_check(scene, pb.score_scene(scene, [], holder), holder, pb.DETECT_PARAMS) == (0, 0)
+    hidden = _corners_unseen(pb.make_scene(1, "single", holder, "tof", 0), holder.models[0])
+    assert pb._truth_check(hidden, pb.score_scene(hidden, [], holder), holder, pb.DETECT_PARAMS) == (0, 1)
 
 
 def test_the_baseline_judges_a_pose_by_the_residuals_its_icp_minimises(holder):
