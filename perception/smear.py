@@ -93,9 +93,9 @@ MIN_COMPARED_PIXELS = 300
 MAX_TRUNCATION = 0.02  # share of the model outside the image (as verify.Limits)
 # ... and the prediction must explain most of the segment it was matched on: the fits within 1 mm
 # / 1 deg of a true pose explained 0.885-0.993 of their segments' returns (time-of-flight clutter,
-# seed 0: 40 frames of demo parts, 50 of a thin Z bracket), the two Z brackets accepted on a
-# distractor and a neighbour 0.74. One that explains less is carved at its silhouette instead
-# (detect._FrameMatcher._carve_by_smeared), and judged again on that piece.
+# seed 0: 40 frames of demo parts, 50 of a thin Z bracket), the two Z brackets accepted beside
+# distractors, where there was none, 0.74. One that explains less is carved at its silhouette
+# instead (detect._FrameMatcher._carve_by_smeared), and judged again on that piece.
 MIN_FITNESS = 0.85
 AMBIGUITY_MARGIN = 0.02  # inlier ratio another pose must come within to make the pose ambiguous
 SOURCE = "smeared"
