@@ -580,6 +580,7 @@ def _disambiguate(best, segment, depth, camera, T_base_camera, params, plane, no
 
     # each twin from the pose as it stands then (a twin that replaced it is turned in its stead)
     makers = [lambda T, S=S: T @ S for S in near_symmetries(best.model)] + [seen_alike]
+    evidence_frame = _evidence_frame(depth, camera, T_base_camera, plane, noise)
     for make in makers:
         start = make(best.T_base_part)
         if start is None:
@@ -604,8 +605,7 @@ def _disambiguate(best, segment, depth, camera, T_base_camera, params, plane, no
         # the returns where the twin differs are asked only about a near-symmetric twin: one the
         # camera sees alike differs in under a tenth of the pixels, and there the prediction's own
         # errors decide (a stepped block on time of flight, scene 188, favoured half turned)
-        frame = None if make is seen_alike else _evidence_frame(depth, camera, T_base_camera, plane, noise)
-        favoured = _favoured(best, twin, margin, frame, blocked)
+        favoured = _favoured(best, twin, margin, None if make is seen_alike else evidence_frame, blocked)
         if favoured is best:
             continue
         if favoured is twin:
@@ -631,17 +631,17 @@ def _evidence_frame(depth, camera, T_base_camera, plane, noise) -> smear.Frame |
 
 def _favoured(best: Candidate, twin: Candidate, margin: float, frame: smear.Frame | None,
               blocked: np.ndarray | None) -> Candidate | None:
-    """Of a pose and a twin that verifies about as well, the one the data favour, or None.
+    """Of an accepted pose and a twin that verifies about as well, the one the data favour, or None.
 
     With a frame, where the two predictions differ (a chamfered corner here or there) the returns
     decide when their likelihood ratio is decisive (smear.evidence) and verification does not say
-    otherwise: the favoured one must verify, and the pose is not kept against a twin that verified
+    otherwise: a favoured twin must verify, and the pose is not kept against a twin that verified
     better by more than the margin. Else the twin replaces the pose only if it verified better by
     the margin.
     """
     if frame is not None:
         told = smear.evidence(best.model, best.T_base_part, twin.T_base_part, frame, blocked)
-        if told.decisive and told.nats > 0 and best.verdict.accepted and twin.quality <= best.quality + margin:
+        if told.decisive and told.nats > 0 and twin.quality <= best.quality + margin:
             return best
         if told.decisive and told.nats < 0 and twin.verdict.accepted:
             return twin

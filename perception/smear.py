@@ -519,7 +519,6 @@ def polish(
     T_base_part: np.ndarray,
     frame: Frame,
     blocked: np.ndarray | None = None,
-    tall_only: bool = True,
 ) -> SmearFit | None:
     """A pose the normal path accepted, fitted once more through the smear (shift across the belt,
     turn about its normal, blur width; height and tilt from the face it lies on). None where this
@@ -533,22 +532,20 @@ def polish(
     polish brought them to 0.04-0.27 deg and 0.04-0.54 mm: the prediction through the blur uses
     every return the step smears, the outline only the crossing."""
     sigma0 = first_sigma_px(frame.edge_band_px)
-    scene = _scene_for(model, T_base_part, frame, sigma0, blocked, tall_only)
+    scene = _scene_for(model, T_base_part, frame, sigma0, blocked)
     if scene is None:
         return None
     return fit(model, T_base_part, scene, sigma0)
 
 
-def _scene_for(model: PartModel, T: np.ndarray, frame: Frame, sigma0: float, blocked,
-               tall_only: bool = True) -> _Scene | None:
-    """The window around the model at T, or None if the part is not one this path can judge
-    (too little of it tall, unless not tall_only; or out of the image)."""
+def _scene_for(model: PartModel, T: np.ndarray, frame: Frame, sigma0: float, blocked) -> _Scene | None:
+    """The window around the model at T, or None if the part is not one this path can judge."""
     window = window_for(model, T, frame.camera, frame.T_base_camera, sigma0)
     if window is None:
         return None
     scene = _Scene(frame.depth, frame.camera, frame.T_base_camera, frame.plane, window, blocked, frame.noise_mm,
                    int(np.ceil(BLUR_REACH_SIGMAS * sigma0)))
-    return scene if not tall_only or tall_pixels(model, T, scene) >= MIN_TALL_PIXELS else None
+    return scene if tall_pixels(model, T, scene) >= MIN_TALL_PIXELS else None
 
 
 def _twins(model: PartModel, f: SmearFit, scene: _Scene, sigma0: float) -> list[tuple[PartModel, SmearFit]]:

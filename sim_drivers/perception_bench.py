@@ -34,8 +34,9 @@ JSON report (``cell bench perception --json``), top level: ``profile``, ``scenes
 worker matched segments ahead: then the per-stage times add up both processes' work, while
 ``ms_per_part`` stays wall time), ``models``, ``model_prep_ms`` (once, not in the per-part
 times; with the second process, its preparation too), ``wall_s``, ``criteria``,
-``speedup_vs_baseline`` (baseline median ms per part / cellctl's), ``failures`` (up to 200 records per method: method, scene kind and index, part,
-outcome, errors, the pipeline's rejection reasons), and ``methods``: per method (``cellctl``,
+``speedup_vs_baseline`` (baseline median ms per part / cellctl's), ``failures`` (up to 200
+records per method: method, scene kind and index, part, outcome, errors, the pipeline's
+rejection reasons), and ``methods``: per method (``cellctl``,
 ``baseline``) ``parts``, ``success_rate``, ``accepted_wrong_rate``, ``rejected_rate``,
 ``false_positives``, ``distractors_accepted``, ``rejected_truth_unsupported_rate`` (cellctl: the
 share of parts that were rejected and whose true pose fails verification too),

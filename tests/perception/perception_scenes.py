@@ -9,7 +9,7 @@ import numpy as np
 import trimesh
 
 from drivers.types import CameraIntrinsics
-from perception.geometry import invert, pose, rotation_about
+from perception.geometry import invert, pose, project, rotation_about, transform_points
 from perception.types import Camera, DetectParams, ModelSpec
 from sim_drivers.sensor_model import PROFILES, SceneObject, render_frame
 
@@ -125,3 +125,26 @@ def assert_every_part_found_and_nothing_else(scored: dict, outcomes: dict) -> No
     """Every ground-truth part of a bench scene found right, and nothing accepted that is none."""
     assert set(outcomes.values()) == {"success"}, outcomes
     assert scored["false_positives"] == 0 and scored["distractors_accepted"] == 0
+
+
+def without_top_corners(depth: np.ndarray, vertices: np.ndarray, T_base_part: np.ndarray,
+                        radius_px: float = 24.0) -> np.ndarray:
+    """The depth image (a copy) with no returns within radius_px (24: ~13 mm at 600 mm) of the part's
+    four top bounding-box corners, at this pose: dark spots where a near-symmetric plate's
+    chamfered corner, and the corners its half turns take it to, would show."""
+    v = np.asarray(vertices)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    corners = np.array([[x, y, hi[2]] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
+    out = np.array(depth, copy=True)
+    vv, uu = np.mgrid[0 : out.shape[0], 0 : out.shape[1]]
+    for u, w in project(transform_points(invert(T_BASE_CAMERA) @ T_base_part, corners), CAMERA):
+        out[np.hypot(uu - u, vv - w) < radius_px] = np.nan
+    return out
+
+
+def camera_points(depth: np.ndarray) -> np.ndarray:
+    """(N, 3) camera-frame points of a depth image's returns (row-major)."""
+    ok = np.isfinite(depth)
+    vv, uu = np.nonzero(ok)
+    z = np.asarray(depth[ok], dtype=np.float64)
+    return np.stack([(uu - CAMERA.cx) / CAMERA.fx * z, (vv - CAMERA.cy) / CAMERA.fy * z, z], axis=1)

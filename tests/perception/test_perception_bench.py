@@ -12,7 +12,7 @@ import json
 import numpy as np
 import open3d as o3d
 import pytest
-from perception_scenes import BLANK, BRACKET, REPO
+from perception_scenes import BLANK, BRACKET, REPO, camera_points, without_top_corners
 
 from cell.config_loader import load_recipe
 from cell.vision import model_spec
@@ -176,21 +176,9 @@ def _corners_unseen(scene: pb.BenchScene, model) -> pb.BenchScene:
     """The scene with no returns within 13 mm of the part's four top corners (dark spots, say)."""
     import dataclasses
 
-    from perception.geometry import project
-
     (part,) = scene.parts
-    v = np.asarray(model.vertices)
-    lo, hi = v.min(axis=0), v.max(axis=0)
-    corners = np.array([[x, y, hi[2]] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
-    depth = np.array(scene.depth, dtype=np.float32)
-    vv, uu = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
-    for u, w in project(transform_points(invert(pb.T_BASE_CAMERA) @ part.T_base_object, corners), pb.CAMERA):
-        depth[np.hypot(uu - u, vv - w) < 24] = np.nan
-    ok = np.isfinite(depth)
-    vv, uu = np.nonzero(ok)
-    z = depth[ok].astype(np.float64)
-    points = np.stack([(uu - pb.CAMERA.cx) / pb.CAMERA.fx * z, (vv - pb.CAMERA.cy) / pb.CAMERA.fy * z, z], axis=1)
-    return dataclasses.replace(scene, depth=depth, points_camera=points)
+    depth = without_top_corners(np.asarray(scene.depth, dtype=np.float32), model.vertices, part.T_base_object)
+    return dataclasses.replace(scene, depth=depth, points_camera=camera_points(depth))
 
 
 def test_the_truth_check_tells_a_part_whose_twin_verifies_as_well(model_cache):

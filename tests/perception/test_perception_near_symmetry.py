@@ -7,12 +7,19 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from perception_scenes import CAMERA, INTRINSICS, REPO, T_BASE_CAMERA, belt_object
+from perception_scenes import (
+    CAMERA,
+    INTRINSICS,
+    REPO,
+    T_BASE_CAMERA,
+    belt_object,
+    without_top_corners,
+)
 
 from cell.config_loader import load_recipe
 from cell.vision import model_spec
 from perception.detect import OVERSIZE_RATIO, detect, match_segment, segment_scene
-from perception.geometry import pose, pose_error, project, rotation_about, transform_points
+from perception.geometry import pose, pose_error, rotation_about, transform_points
 from perception.models import load_model, near_symmetries
 from perception.types import DetectParams
 from sim_drivers.sensor_model import PROFILES, SceneObject, render_frame
@@ -36,25 +43,14 @@ def test_near_symmetries_are_found_only_where_the_part_has_them(model_cache, pla
     assert near_symmetries(_model(model_cache, "l_bracket_80x50x40.yaml")) == ()  # nothing like itself
 
 
-def _corners(plate) -> np.ndarray:
-    """The four bounding-box corners on the top face (part frame): the chamfered one and where
-    the half turns take it."""
-    v = np.asarray(plate.vertices)
-    lo, hi = v.min(axis=0), v.max(axis=0)
-    return np.array([[x, y, hi[2]] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
-
-
 def _scene(plate, yaw: float, seed: int, hide_corners: bool):
     T = pose(rotation_about((0, 0, 1), yaw), (450.0, 0.0, -float(np.asarray(plate.vertices)[:, 2].min())))
     obj = SceneObject(np.asarray(plate.vertices), np.asarray(plate.triangles), T, 1)
     frame, _ = render_frame([belt_object(), obj], T_BASE_CAMERA, INTRINSICS, PROFILES["structured_light"],
                             np.random.default_rng(seed))
     depth = np.array(frame.depth)
-    if hide_corners:
-        # no returns around the corners (dark spots, reflections): what tells the twins apart
-        vv, uu = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
-        for u, v in project(transform_points(np.linalg.inv(T_BASE_CAMERA) @ T, _corners(plate)), CAMERA):
-            depth[np.hypot(uu - u, vv - v) < 24] = np.nan  # ~13 mm around each: the chamfer's size
+    if hide_corners:  # no returns around the corners (dark spots, reflections): what tells the twins apart
+        depth = without_top_corners(depth, plate.vertices, T)
     ok = np.isfinite(depth)
     vv, uu = np.nonzero(ok)
     z = depth[ok]
@@ -134,9 +130,7 @@ def _tof_frame(plate, model_cache, index: int, seed: int, hide_corners: bool = F
     T = scene.parts[0].T_base_object
     depth = np.array(scene.depth, dtype=np.float64)
     if hide_corners:
-        vv, uu = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
-        for u, v in project(transform_points(np.linalg.inv(pb.T_BASE_CAMERA) @ T, _corners(plate)), pb.CAMERA):
-            depth[np.hypot(uu - u, vv - v) < 24] = np.nan
+        depth = without_top_corners(depth, plate.vertices, T)
     seg = segment_scene(scene.points_camera, depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT,
                         OVERSIZE_RATIO * plate.diameter)
     return T, smear.Frame(depth, pb.CAMERA, pb.T_BASE_CAMERA, seg.plane, seg.noise.depth_mm, seg.noise.edge_band_px)
