@@ -477,6 +477,7 @@ def frame_limits(params: DetectParams, noise: SensorNoise | None = None) -> veri
                                 if noise.depth_mm > NOISY_SENSOR_MM else params.max_rotation_sigma_deg),
         max_rest_tilt_deg=params.max_rest_tilt_deg + REST_TILT_DEG_PER_MM * noise.depth_mm,
         normal_limit_deg=max(MIN_NORMAL_LIMIT_DEG, NORMAL_DEG_PER_MM * noise.depth_mm),
+        outline_judges_edges_only=noise.depth_mm <= NOISY_SENSOR_MM,
     )
 
 

@@ -89,6 +89,9 @@ class Limits:
     max_rotation_sigma_deg: float = np.inf
     max_rest_tilt_deg: float = np.inf
     normal_limit_deg: float = 10.0  # a seen normal agrees within this
+    # a pose whose model shows the sensor nothing beyond its mixed pixels is judged by its outline
+    # (verify.outline_only)
+    outline_judges_edges_only: bool = False
 
 
 def render_window(
@@ -202,6 +205,8 @@ def compare_depth(
         observed[window] = depth[iv0:iv1, iu0:iu1]
         if blocked is not None:
             others[window] = blocked[iv0:iv1, iu0:iu1]
+    judgeable = _judgeable(hit & inside & (rendering.cos_incidence > GRAZING_COS), step,
+                           edge_band_px if plane_camera is not None else 1)
     if edge_band_px > 1 and plane_camera is not None and step.any():
         # (grown: diagonal neighbours are as close to an edge)
         band = grown(step, edge_band_px - 1) & ~step
@@ -232,7 +237,10 @@ def compare_depth(
         "missing_ratio": 1.0 - n_seen / n_core if n_core else 1.0,
         "depth_rmse_mm": float(np.sqrt(np.mean(diff[inl] ** 2))) if inl.any() else float("inf"),
         "truncation": float(truncation),
+        "depth_core_pixels": float(judgeable),
     }
+    if edge_band_px > 1:
+        scores["seen_past_share"] = _seen_past_share(hit & inside, observed, R, tolerance_mm, edge_band_px)
     # the operator's support (4 px) must not reach a rendered depth step: across one the box mixes
     # two surfaces, and the observed side of it also the sensor's mixed pixels
     reach = NORMAL_BOX_PX // 2 + NORMAL_STEP_PX
@@ -247,6 +255,27 @@ def compare_depth(
     scores["normal_error_deg"] = float(np.median(angles)) if angles.size else float("inf")
     scores["normal_agreement"] = float((angles <= normal_limit_deg).mean()) if angles.size else 0.0
     return scores
+
+
+def _seen_past_share(model_pixels, observed, R, tolerance_mm: float, edge_band_px: int) -> float:
+    """Share of the model's rendered pixels with a return where the camera saw past the model (the
+    belt, a lower neighbour), farther than the sensor's mixed pixels reach from every pixel where it
+    saw the model's surface: no edge smear explains those."""
+    with np.errstate(invalid="ignore"):
+        returned = model_pixels & np.isfinite(observed)
+        on_surface = returned & (np.abs(observed - R) <= tolerance_mm)
+        past = returned & (observed - R > tolerance_mm) & ~grown(on_surface, edge_band_px)
+    n = int(returned.sum())
+    return float(past.sum()) / n if n else 1.0
+
+
+def _judgeable(pixels: np.ndarray, step: np.ndarray, edge_band_px: int) -> int:
+    """How many of these rendered pixels the depth comparison keeps whatever the camera saw there:
+    those beyond the sensor's mixed pixels from every rendered step (compare_depth leaves out the
+    first ring always, the rest of the band where the return lies above the belt)."""
+    reach = max(edge_band_px - 1, 1) if edge_band_px > 1 else 0
+    near_step = grown(step, reach) if reach else step
+    return int((pixels & ~near_step).sum())
 
 
 def _box_means(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -445,14 +474,11 @@ def judge(scores: dict[str, float], spec: ModelSpec, limits: Limits = Limits()) 
     alone gives the segment's points."""
     failures = []
     max_rmse = max(spec.max_rmse_mm, limits.rmse_floor_mm)
-    if scores.get("visible_pixels", 0.0) < MIN_VISIBLE_PIXELS:
-        failures.append(f"only {scores.get('visible_pixels', 0):.0f} model pixels visible < {MIN_VISIBLE_PIXELS}")
-    if scores["inlier_ratio"] < spec.min_inlier_ratio:
-        failures.append(f"inlier ratio {scores['inlier_ratio']:.2f} < {spec.min_inlier_ratio:.2f}")
-    if scores["free_space_violation"] > spec.max_free_space_violation:
-        failures.append(
-            f"free-space violation {scores['free_space_violation']:.3f} > {spec.max_free_space_violation:.3f}"
-        )
+    if not outline_only(scores, limits):
+        failures += _depth_failures(scores, spec)
+    elif scores["seen_past_share"] > spec.max_free_space_violation:
+        failures.append(f"seen past the model beyond its edges {scores['seen_past_share']:.3f} > "
+                        f"{spec.max_free_space_violation:.3f}")
     gap = scores.get("support_gap_mm", 0.0)
     if gap < -limits.max_support_gap_mm:
         failures.append(f"model below the belt by {-gap:.1f} mm")
@@ -465,7 +491,7 @@ def judge(scores: dict[str, float], spec: ModelSpec, limits: Limits = Limits()) 
             f"pose weakly held by the data: rotation sigma {scores['rotation_sigma_deg']:.2f} deg > "
             f"{limits.max_rotation_sigma_deg:.2f} deg"
         )
-    if scores.get("hidden_behind_ratio", 0.0) > spec.max_hidden_behind:
+    if not outline_only(scores, limits) and scores.get("hidden_behind_ratio", 0.0) > spec.max_hidden_behind:
         failures.append(
             f"model behind the observed surface {scores['hidden_behind_ratio']:.3f} > {spec.max_hidden_behind:.3f}"
         )
@@ -488,8 +514,32 @@ def judge(scores: dict[str, float], spec: ModelSpec, limits: Limits = Limits()) 
     return Verdict(not failures, "; ".join(failures) if failures else "ok", scores)
 
 
+def outline_only(scores: dict[str, float], limits: Limits) -> bool:
+    """Is this pose judged by its outline and surface fit alone? Where the model shows the sensor
+    nothing but edges (under MIN_VISIBLE_PIXELS beyond its mixed pixels: a 3 mm sheet seen edge-on
+    is 5 pixels wide, a 3-pixel band eats it from both sides), on a sensor whose outline is sharp
+    enough to judge by (Limits.outline_judges_edges_only), and where the outline was judged."""
+    return (limits.outline_judges_edges_only and "silhouette_coverage" in scores and "seen_past_share" in scores
+            and scores.get("depth_core_pixels", np.inf) < MIN_VISIBLE_PIXELS)
+
+
+def _depth_failures(scores: dict[str, float], spec: ModelSpec) -> list[str]:
+    failures = []
+    if scores.get("visible_pixels", 0.0) < MIN_VISIBLE_PIXELS:
+        failures.append(f"only {scores.get('visible_pixels', 0):.0f} model pixels visible < {MIN_VISIBLE_PIXELS}")
+    if scores["inlier_ratio"] < spec.min_inlier_ratio:
+        failures.append(f"inlier ratio {scores['inlier_ratio']:.2f} < {spec.min_inlier_ratio:.2f}")
+    if scores["free_space_violation"] > spec.max_free_space_violation:
+        failures.append(
+            f"free-space violation {scores['free_space_violation']:.3f} > {spec.max_free_space_violation:.3f}"
+        )
+    return failures
+
+
 def quality(scores: dict[str, float]) -> float:
     """One number to rank verified candidates: agreement, explained segment, no see-through."""
+    if scores.get("outline_only"):
+        return scores["fitness"] * scores["silhouette_coverage"]
     return scores["inlier_ratio"] * scores["fitness"] * (1.0 - 4.0 * scores["free_space_violation"])
 
 
@@ -528,6 +578,7 @@ def verify(
         scores.update(silhouette_agreement(model, T_base_part, T_base_camera, edges, blocked=blocked, camera=camera,
                                            plane=plane, min_edge_height_mm=limits.min_edge_height_mm,
                                            coverage_gate_mm=limits.coverage_gate_mm))
+    scores["outline_only"] = float(outline_only(scores, limits))
     return dataclasses.replace(judge(scores, model.spec, limits), rendering=rendering)
 
 
