@@ -12,7 +12,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from perception_scenes import REPO
+from perception_scenes import REPO, bench_outcomes
 
 from perception import verify
 from perception.types import Camera, Plane
@@ -66,15 +66,6 @@ def test_the_camera_seeing_past_a_strip_counts_only_beyond_the_mixed_pixels():
     assert share == pytest.approx(17 / 60)
 
 
-def _single(z_bracket, seed: int, index: int):
-    from perception import detect as D
-    from sim_drivers import perception_bench as pb
-
-    scene = pb.make_scene(index, "single", z_bracket, "stereo", seed)
-    params = D.DetectParams(**{**pb.DETECT_PARAMS.__dict__, "seed": seed})
-    return scene, params
-
-
 def _without_outline_judging(m):
     from perception import detect as D
 
@@ -84,17 +75,14 @@ def _without_outline_judging(m):
 
 @pytest.mark.parametrize("seed", sorted(ON_ITS_SIDE))
 def test_a_sheet_seen_edge_on_is_found_by_its_outline(z_bracket, monkeypatch, seed):
-    from perception import detect as D
     from sim_drivers import perception_bench as pb
 
     def outcomes():
         found = []
         for index in ON_ITS_SIDE[seed]:
-            scene, params = _single(z_bracket, seed, index)
-            result = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, z_bracket.models,
-                              params, expected_plane=pb.BELT)
-            scored = pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections], z_bracket)
-            found.append((scored["per_part"][0][1], result))
+            result, _, by_object = bench_outcomes(pb.make_scene(index, "single", z_bracket, "stereo", seed), z_bracket,
+                                                  seed)
+            found.append((*by_object.values(), result))
         return found
 
     with monkeypatch.context() as m:
@@ -115,15 +103,10 @@ def test_judged_by_its_outline_a_sheet_is_never_accepted_half_turned(z_bracket, 
     """Stereo clutter, seed 0: beside neighbours that hide its flange ends, the bracket half turned
     about its web (10 mm off, 180 deg) has as good an outline as the truth (coverage 0.93 and
     0.99); only the camera seeing past its foot tells it."""
-    from perception import detect as D
     from sim_drivers import perception_bench as pb
 
     def outcomes():
-        scene = pb.make_scene(index, "clutter", z_bracket, "stereo", 0)
-        result = D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, z_bracket.models,
-                          pb.DETECT_PARAMS, expected_plane=pb.BELT)
-        dets = [(d.part_name, d.T_base_part) for d in result.detections]
-        return [o for _, o, *_ in pb.score_scene(scene, dets, z_bracket)["per_part"]]
+        return list(bench_outcomes(pb.make_scene(index, "clutter", z_bracket, "stereo", 0), z_bracket)[2].values())
 
     with monkeypatch.context() as m:
         m.setattr(verify, "_seen_past_share", lambda *args: 0.0)
