@@ -19,7 +19,7 @@ import numpy as np
 from cell.config import CellConfig, Recipe
 from drivers.types import PointCloudFrame
 from perception.ahead import AheadWorker
-from perception.detect import DetectParams, detect, prepare_models
+from perception.detect import DetectParams, EdgeBandMemory, detect, prepare_models
 from perception.models import ModelSpec, load_model
 from perception.types import Camera
 
@@ -71,6 +71,7 @@ class Vision:
             rest_prior_sigma_mm=p.rest_prior_sigma,
         )
         self.station = np.asarray(config.frames.scan_station, dtype=float)
+        self.band_memory = EdgeBandMemory()  # the camera's smear, from the frames that show it
 
     def _second_process(self) -> AheadWorker | None:
         try:
@@ -101,7 +102,8 @@ class Vision:
             # a re-scan should not repeat the same random draws that just failed
             params = dataclasses.replace(params, seed=params.seed + 7919 * attempt)
         started = time.perf_counter()
-        result = detect(frame.points, frame.depth, camera, self.T_base_camera, self.models, params, ahead=self.ahead)
+        result = detect(frame.points, frame.depth, camera, self.T_base_camera, self.models, params, ahead=self.ahead,
+                        band_memory=self.band_memory)
         wall_ms = (time.perf_counter() - started) * 1000.0
         chosen, reason = self._at_station(result)
         return StationMatch(chosen, reason, dict(result.timings_ms), wall_ms,

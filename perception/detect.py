@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
@@ -83,6 +84,7 @@ NOISY_SENSOR_MM, NOISY_SMOOTH_PX = 1.0, 5  # depth noise above which segments ar
 # a pixel, and bounding its pairs to their intervals made brackets worse (rotation p95 0.066 ->
 # 0.074 deg, 25 singles), so there the midpoints are fitted as before.
 SHARP_OUTLINE_NOISE_MM = 0.2
+BAND_MEMORY_FRAMES = 25  # EdgeBandMemory: the median of the bands this many frames measured
 # The surface returns used for fitting keep this far from the outline: mixed pixels of a smeared
 # tall step (2 mm sigma) pull the fit (a bracket on its side came out 1.4 mm / 1.8 deg off).
 CORE_ERODE_PX, NOISY_CORE_ERODE_PX = 2, 5
@@ -136,10 +138,33 @@ class SensorNoise:
     depth_mm: float = 0.0
     edge_band_px: int = 1
     surface_block_px: int = 1
+    band_measured: bool = False  # edge_band_px from this frame's tall steps, not from frames before
 
     @property
     def surface_mm(self) -> float:
         return self.depth_mm / max(self.surface_block_px, 1)
+
+
+class EdgeBandMemory:
+    """The sensor's edge band as the frames before measured it, for a frame with too few tall steps
+    to measure its own: one camera's smear is the same in every frame, and a frame that shows only
+    low steps or slopes says nothing about it. On time of flight a Z bracket tilted on its hull
+    face showed 42-49 outline pixels at tall steps, under the 50 the estimate needs; judged with a
+    band of 1, its mixed pixels counted as see-through, and 27 of 200 single scenes were rejected
+    with the true pose failing too. Keep one per camera (a vision station, a bench run)."""
+
+    def __init__(self, frames: int = BAND_MEMORY_FRAMES):
+        self._bands: deque[int] = deque(maxlen=frames)
+
+    def remember(self, band_px: int) -> None:
+        self._bands.append(int(band_px))
+
+    @property
+    def band_px(self) -> int | None:
+        """The median of the bands measured on the last frames that could, or None before any."""
+        if not self._bands:
+            return None
+        return int(round(float(np.median(self._bands))))
 
 
 @dataclass
@@ -159,8 +184,12 @@ def segment_scene(
     expected_plane: Plane | None = None,
     max_extent_mm: float = np.inf,
     models: Sequence[PartModel] = (),
+    unmeasured_band_px: int | None = None,
 ) -> SceneSegmentation:
     """Preprocessing up to clean, image-aware segments.
+
+    unmeasured_band_px: the sensor's edge band where this frame's tall steps are too few to
+    measure it (EdgeBandMemory.band_px); None: 1, as for a sensor without smear.
 
     A cluster larger than max_extent_mm is split in the image where the belt shows between
     touching parts, and what is still too large is carved by the models' footprints
@@ -255,7 +284,8 @@ def segment_scene(
     if segments:
         z = float(np.median(np.abs(transform_points(invert(T_base_camera), segments[0].points)[:, 2])))
         block = max(1, int(round(SURFACE_VOXEL_MM * camera.fx / max(z, 1e-6))))
-    noise = SensorNoise(noise_mm, preprocess.estimate_edge_band_px(seg_images), block)
+    band = preprocess.estimate_edge_band_px(seg_images)
+    noise = SensorNoise(noise_mm, band if band is not None else (unmeasured_band_px or 1), block, band is not None)
     timer.add("noise", t)
     return SceneSegmentation(segments, plane, timer.ms, noise)
 
@@ -1535,6 +1565,7 @@ def detect(
     *,
     expected_plane: Plane | None = None,
     ahead: ahead_mod.AheadWorker | None = None,
+    band_memory: EdgeBandMemory | None = None,
 ) -> DetectionResult:
     """Find every modelled part in one frame.
 
@@ -1543,13 +1574,17 @@ def detect(
     ahead: a second process for these models (perception.ahead), which matches the frame's
     clusters ahead of this one: the same detections, sooner. Stage times then add up both
     processes' work; `total` is the wall time.
+    band_memory: the camera's edge band from the frames before (EdgeBandMemory), for a frame that
+    cannot measure its own; this frame's is added to it where it can.
     Detections come best first: the most completely seen part (highest inlier ratio, fitness)
     is the one to pick first.
     """
     t_start = time.perf_counter()
     largest = max((m.diameter for m in models), default=np.inf)
     seg = segment_scene(points_camera, depth, camera, T_base_camera, params, expected_plane, OVERSIZE_RATIO * largest,
-                        models)
+                        models, None if band_memory is None else band_memory.band_px)
+    if band_memory is not None and seg.noise.band_measured:
+        band_memory.remember(seg.noise.edge_band_px)
     timings = {k: 0.0 for k in ("crop", "plane", "outliers", "voxel", "cluster", "segment", "noise")}
     timings.update(seg.timings_ms)
     timings.update(_stage_times())

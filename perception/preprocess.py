@@ -321,17 +321,17 @@ def estimate_depth_noise(depth: np.ndarray, row_step: int = 3) -> float:
     return float(1.4826 * np.median(np.abs(d2)) / np.sqrt(6.0))
 
 
-def estimate_edge_band_px(segments: list[SegmentImage], min_boundary: int = 50) -> int:
+def estimate_edge_band_px(segments: list[SegmentImage], min_boundary: int = 50) -> int | None:
     """How many pixels from a depth discontinuity the sensor's mixed pixels reach (>= 1).
 
     Mixed pixels per outline pixel at tall steps is the width of the smear in pixels; the band is
     one pixel (the pixels adjacent to the step, always left out) plus that width, rounded.
-    Without enough tall steps in the frame, 1.
+    None without enough tall steps in the frame to tell (detect.EdgeBandMemory then has it).
     """
     mixed = sum(s.mixed_pixels for s in segments)
     boundary = sum(s.step_boundary for s in segments)
     if boundary < min_boundary:
-        return 1
+        return None
     return 1 + int(round(mixed / boundary))
 
 

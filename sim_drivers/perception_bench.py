@@ -70,6 +70,7 @@ from perception.ahead import AheadWorker
 from perception.detect import (
     AMBIGUOUS,
     OVERSIZE_RATIO,
+    EdgeBandMemory,
     detect,
     prepare_models,
     segment_scene,
@@ -577,6 +578,9 @@ def _run_scenes(config: BenchConfig, models: _Models, model_ms: float, ahead, pr
     rows: dict[str, list[dict]] = {m: [] for m in METHODS}
     failures: dict[str, list[dict]] = {m: [] for m in METHODS}
     plan = [("single", i) for i in range(config.scenes)] + [("clutter", i) for i in range(config.clutter_scenes)]
+    # one camera through the run, as in a cell: a frame too plain to measure its smear takes the
+    # band from the frames before
+    band_memory = EdgeBandMemory()
     t_run = time.perf_counter()
     for kind, i in plan:
         scene = make_scene(i, kind, models, config.profile, config.seed)
@@ -584,7 +588,7 @@ def _run_scenes(config: BenchConfig, models: _Models, model_ms: float, ahead, pr
         t0 = time.perf_counter()
         try:
             res = detect(scene.points_camera, scene.depth, CAMERA, T_BASE_CAMERA, models.models, params,
-                         expected_plane=BELT, ahead=ahead)
+                         expected_plane=BELT, ahead=ahead, band_memory=band_memory)
             dets = [(d.part_name, d.T_base_part) for d in res.detections]
             stages = {k: v for k, v in res.timings_ms.items() if k != "total"}
             reasons = [f"{r.best_part}: {r.reason}" for r in res.rejections]
@@ -593,7 +597,7 @@ def _run_scenes(config: BenchConfig, models: _Models, model_ms: float, ahead, pr
             dets, stages, reasons = [], {}, [f"crash: {type(exc).__name__}: {exc}"]
         ms = (time.perf_counter() - t0) * 1e3
         s = score_scene(scene, dets, models)
-        unsupported, ambiguous = _truth_check(scene, s, models, params)
+        unsupported, ambiguous = _truth_check(scene, s, models, params, band_memory.band_px)
         rows["cellctl"].append({**s, "ms": ms, "n_parts": len(scene.parts), "stages": stages, "kind": kind,
                                 "reasons": [r.split(": ", 1)[-1] for r in reasons],
                                 "truth_unsupported": unsupported, "truth_ambiguous": ambiguous})
@@ -634,15 +638,17 @@ def _run_scenes(config: BenchConfig, models: _Models, model_ms: float, ahead, pr
 FAILURES_KEPT = 200  # per method in the JSON (the baseline's used to crowd out the pipeline's)
 
 
-def _truth_check(scene: BenchScene, scored: dict, models: _Models, params: DetectParams) -> tuple[int, int]:
+def _truth_check(scene: BenchScene, scored: dict, models: _Models, params: DetectParams,
+                 unmeasured_band_px: int | None = None) -> tuple[int, int]:
     """Of the scene's rejected parts: how many fail verification even at their true pose, and how
-    many pass it there but cannot be told from a near-symmetric twin. The rest were missed."""
+    many pass it there but cannot be told from a near-symmetric twin. The rest were missed.
+    unmeasured_band_px: the edge band the detection had where the frame could not measure it."""
     rejected = [t for t, (_, outcome, _) in zip(scene.parts, scored["per_part"], strict=True) if outcome == "rejected"]
     if not rejected or scene.object_ids is None:
         return 0, 0
     largest = max(m.diameter for m in models.models)
     seg = segment_scene(scene.points_camera, scene.depth, CAMERA, T_BASE_CAMERA, params, BELT,
-                        OVERSIZE_RATIO * largest, models.models)
+                        OVERSIZE_RATIO * largest, models.models, unmeasured_band_px)
     ids = scene.object_ids.ravel()
     verdicts = [verify_known_pose(models.by_name[t.name], t.T_base_object, np.flatnonzero(ids == t.object_id), seg,
                                   scene.depth, CAMERA, T_BASE_CAMERA, params) for t in rejected]
