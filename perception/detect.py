@@ -88,6 +88,8 @@ BAND_MEMORY_FRAMES = 25  # EdgeBandMemory: the median of the bands this many fra
 # The surface returns used for fitting keep this far from the outline: mixed pixels of a smeared
 # tall step (2 mm sigma) pull the fit (a bracket on its side came out 1.4 mm / 1.8 deg off).
 CORE_ERODE_PX, NOISY_CORE_ERODE_PX = 2, 5
+MIN_SEGMENT_POINTS = 10  # block-averaged core points a segment needs
+THIN_CORE_ERODE_PX = 0  # ... and the core's erosion on a noisy sensor where the usual one leaves fewer
 
 
 class _Timer:
@@ -351,15 +353,26 @@ def build_segment(
     noise_mm: the frame's depth noise; above NOISY_SENSOR_MM pixels are classified smoothed.
     """
     noisy = noise_mm > NOISY_SENSOR_MM
-    seg_img = preprocess.segment_image(
-        depth, camera, T_base_camera, plane, pixels, jump_mm=params.plane_distance_mm, exclude=others,
-        smooth_px=NOISY_SMOOTH_PX if noisy else 0, erode_px=NOISY_CORE_ERODE_PX if noisy else CORE_ERODE_PX,
-    )
+
+    def imaged(erode_px: int) -> preprocess.SegmentImage:
+        return preprocess.segment_image(
+            depth, camera, T_base_camera, plane, pixels, jump_mm=params.plane_distance_mm, exclude=others,
+            smooth_px=NOISY_SMOOTH_PX if noisy else 0, erode_px=erode_px,
+        )
+
+    seg_img = imaged(NOISY_CORE_ERODE_PX if noisy else CORE_ERODE_PX)
+    points = _block_average(depth, camera, T_base_camera, seg_img.core, params.voxel_mm)
+    if len(points) < MIN_SEGMENT_POINTS and noisy:
+        # nothing of it is wider than the core's erosion: a 3 mm sheet on its side on time of flight
+        # (strips 5 pixels wide, 40 mm up) was no segment at all, 16 % of a Z bracket's single scenes.
+        # Its foreground is a segment still: the normal path fails on its blended returns, and the
+        # smeared fit, which predicts the blend, judges it.
+        seg_img = imaged(THIN_CORE_ERODE_PX)
+        points = _block_average(depth, camera, T_base_camera, seg_img.core, params.voxel_mm)
+    if len(points) < MIN_SEGMENT_POINTS:
+        return None
     # all of them: the outline coverage needs them one pixel apart
     edges = replace(seg_img.edges, sharp=noise_mm < SHARP_OUTLINE_NOISE_MM)
-    points = _block_average(depth, camera, T_base_camera, seg_img.core, params.voxel_mm)
-    if len(points) < 10:
-        return None
     surface = _block_average(depth, camera, T_base_camera, seg_img.core, SURFACE_VOXEL_MM)
     return SceneSegment(index, points, surface, seg_img.foreground, edges, n_points), seg_img
 

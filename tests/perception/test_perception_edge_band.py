@@ -79,3 +79,36 @@ def test_with_the_band_of_the_frames_before_a_plain_frame_s_part_is_found(z_brac
 def _frame(pb, z_bracket, index: int):
     scene = pb.make_scene(index, "single", z_bracket, "tof", 0)
     return scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA
+
+
+ON_ITS_SIDE = (1, 16, 27)  # time-of-flight single scenes (seed 0) of the bracket on a side
+
+
+def test_a_sheet_on_its_side_is_a_segment_and_the_smeared_fit_finds_it(z_bracket, monkeypatch):
+    """Seen edge-on the sheet is strips 5 pixels wide, 40 mm up: nothing of it survives the noisy
+    sensor's 5-pixel core erosion, and it was no segment at all (not even a rejection). Its
+    foreground is one now, and through the smear it is found."""
+    from perception import detect as D
+    from sim_drivers import perception_bench as pb
+
+    def outcomes():
+        memory = EdgeBandMemory()
+        D.detect(*_frame(pb, z_bracket, MEASURED), z_bracket.models, pb.DETECT_PARAMS, expected_plane=pb.BELT,
+                 band_memory=memory)
+        found = []
+        for index in ON_ITS_SIDE:
+            scene = pb.make_scene(index, "single", z_bracket, "tof", 0)
+            result = D.detect(*_frame(pb, z_bracket, index), z_bracket.models, pb.DETECT_PARAMS,
+                              expected_plane=pb.BELT, band_memory=memory)
+            scored = pb.score_scene(scene, [(d.part_name, d.T_base_part) for d in result.detections], z_bracket)
+            found.append((scored["per_part"][0][1], result))
+        return found
+
+    with monkeypatch.context() as m:
+        m.setattr(D, "THIN_CORE_ERODE_PX", D.NOISY_CORE_ERODE_PX)
+        before = outcomes()
+        assert all(o == "rejected" and not r.rejections for o, r in before), "precondition: no segment at all"
+    after = outcomes()
+    assert [o for o, _ in after].count("success") >= len(after) - 1, [o for o, _ in after]
+    assert all(o != "accepted_wrong" for o, _ in after)
+    assert all("smear_pixels" in d.scores for o, r in after if o == "success" for d in r.detections)  # smeared
