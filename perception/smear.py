@@ -479,6 +479,8 @@ def match(
     the model outside the image."""
     sigma0 = first_sigma_px(frame.edge_band_px)
     fits: list[tuple[PartModel, SmearFit]] = []
+    scene_of: dict[int, _Scene] = {}  # the window each fit was made in, by id
+    twinned: set[int] = set()  # the fits whose twins were fitted
     for model, T in _distinct(starts, frame.plane)[:STARTS]:
         scene = _scene_for(model, T, frame, sigma0, blocked)
         if scene is None:
@@ -491,8 +493,24 @@ def match(
             best = max(g.scores["smear_inlier_ratio"] for _, g in fits)
             if f.scores["smear_inlier_ratio"] >= best - SCREEN_GAP:
                 f = fit(model, f.T_base_part, scene, sigma0, resumed=f)
-        fits += [(model, f), *_twins(model, f, scene, sigma0)]
-    return _judged(fits, frame, segment_pixels)
+        twins = _twins(model, f, scene, sigma0)
+        twinned.add(id(f))
+        scene_of.update({id(g): scene for _, g in [(model, f), *twins]})
+        fits += [(model, f), *twins]
+    return _judged(_with_the_best_s_twins(fits, twinned, scene_of, sigma0), frame, segment_pixels)
+
+
+def _with_the_best_s_twins(fits, twinned: set[int], scene_of: dict[int, _Scene], sigma0: float):
+    """The fits, and the best one's own twins where it is a twin itself (the turn back from one):
+    a pose is accepted only against its own twins. A stepped block on time of flight (single
+    scene 131) was accepted 180 deg off as the turn back from a poor start's twin (0.967 of the
+    returns explained); its own half turn, the truth, explains them as well."""
+    if not fits:
+        return fits
+    model, best = max(fits, key=lambda mf: mf[1].scores["smear_inlier_ratio"])
+    if id(best) in twinned:
+        return fits
+    return [*fits, *_twins(model, best, scene_of[id(best)], sigma0)]
 
 
 def known_pose(

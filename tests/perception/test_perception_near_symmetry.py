@@ -13,6 +13,7 @@ from perception_scenes import (
     REPO,
     T_BASE_CAMERA,
     belt_object,
+    bench_outcomes,
     without_top_corners,
 )
 
@@ -395,3 +396,24 @@ def test_an_untuned_thin_bracket_in_time_of_flight_clutter_is_never_accepted_off
     outcomes = [o for _, o, _ in after["per_part"]]
     assert after["false_positives"] == 0 and "accepted_wrong" not in outcomes, (after["false_positives"], outcomes)
     assert outcomes.count("success") >= 3, outcomes
+
+
+def test_a_pose_found_as_a_twin_is_judged_against_its_own_twins(stepped, monkeypatch):
+    """Time of flight, seed 0, single scene 131: through the smear, three poor starts (0.32-0.37 of
+    the returns explained) and the turn back from one's half turn, 180 deg off, at 0.967. That
+    pose's own half turn, the truth, explains the returns as well: it is ambiguous, not accepted."""
+    from perception import smear
+    from sim_drivers import perception_bench as pb
+
+    def outcome():
+        scene = pb.make_scene(131, "single", stepped, "tof", 0)
+        result, _, by_object = bench_outcomes(scene, stepped)
+        return [*by_object.values()][0], result
+
+    with monkeypatch.context() as m:
+        m.setattr(smear, "_with_the_best_s_twins", lambda fits, *args: fits)
+        assert outcome()[0] == "accepted_wrong", "precondition: accepted half turned"
+    found, result = outcome()
+    assert found in ("success", "rejected"), found
+    if found == "rejected":
+        assert any(smear.AMBIGUOUS in r.reason for r in result.rejections), [r.reason for r in result.rejections]
