@@ -141,8 +141,10 @@ def test_protective_stop_mid_move_and_unlock_only_after_5_s(kind):
     async def body():
         # at 5x, not the rigs' 50x: the refused unlock must come within 5 sim-s of the stop, and at
         # 50x that is 0.1 s of wall time for four calls through the UR driver's child process (a
-        # loaded CI machine took longer, and the unlock went through)
-        async with rig(kind, speed=5.0, faults=PSTOP_MID_MOVE) as r:
+        # loaded CI machine took longer, and the unlock went through). Staleness is not what this
+        # asserts (test_stale_data_raises_until_the_stream_moves_again does): on a machine running
+        # CI beside two benchmarks the fake stream stalled past the 0.1 s limit while connecting
+        async with rig(kind, speed=5.0, faults=PSTOP_MID_MOVE, freshness_s=1.0) as r:
             robot = await ready(r)
             target = (300.0, 300.0, 300.0)
             with pytest.raises(ProtectiveStop):
