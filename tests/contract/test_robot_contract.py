@@ -7,6 +7,7 @@ Durations are sim seconds; nothing asserts wall-clock performance."""
 from __future__ import annotations
 
 import asyncio
+import inspect
 import sys
 from pathlib import Path
 
@@ -25,11 +26,13 @@ from drivers.errors import (  # noqa: E402
     StaleData,
 )
 from drivers.protocols import Robot  # noqa: E402
+from drivers.robot import URRobot  # noqa: E402
 from drivers.types import DeviceState, RobotMode, SafetyState  # noqa: E402
 from sim_drivers.robot import UNLOCK_REFUSAL  # noqa: E402
 from sim_drivers.world import PartState, make_pose, rotation_about  # noqa: E402
 
 KINDS = ["sim", "ur"]
+DRIVER_FRESHNESS_S = inspect.signature(URRobot).parameters["freshness_s"].default
 PSTOP_MID_MOVE = [{"device": "robot", "fault": "protective_stop", "call": 1}]
 ESTOP_MID_MOVE = [{"device": "robot", "fault": "emergency_stop", "method": "move_l", "call": 1}]
 
@@ -141,10 +144,8 @@ def test_protective_stop_mid_move_and_unlock_only_after_5_s(kind):
     async def body():
         # at 5x, not the rigs' 50x: the refused unlock must come within 5 sim-s of the stop, and at
         # 50x that is 0.1 s of wall time for four calls through the UR driver's child process (a
-        # loaded CI machine took longer, and the unlock went through). Staleness is not what this
-        # asserts (test_stale_data_raises_until_the_stream_moves_again does): on a machine running
-        # CI beside two benchmarks the fake stream stalled past the 0.1 s limit while connecting
-        async with rig(kind, speed=5.0, faults=PSTOP_MID_MOVE, freshness_s=1.0) as r:
+        # loaded CI machine took longer, and the unlock went through)
+        async with rig(kind, speed=5.0, faults=PSTOP_MID_MOVE) as r:
             robot = await ready(r)
             target = (300.0, 300.0, 300.0)
             with pytest.raises(ProtectiveStop):
@@ -243,11 +244,12 @@ def test_workspace_and_speed_limits_are_rejected_before_anything_is_sent(kind):
 @pytest.mark.parametrize("kind", KINDS)
 def test_stale_data_raises_until_the_stream_moves_again(kind):
     async def body():
-        async with rig(kind) as r:
+        # the driver's own freshness limit, not the rigs' looser one (ur_rigs.RIG_FRESHNESS_S)
+        async with rig(kind, freshness_s=DRIVER_FRESHNESS_S) as r:
             robot = await ready(r)
             await robot.status(1.0)
             r.stall_stream()
-            await asyncio.sleep(0.2)  # wall time: beyond URRobot's 0.1 s freshness limit
+            await asyncio.sleep(2 * DRIVER_FRESHNESS_S)  # wall time: beyond it
             with pytest.raises(StaleData):
                 await robot.status(1.0)
             with pytest.raises(StaleData):

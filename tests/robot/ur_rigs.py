@@ -51,6 +51,13 @@ class RobotRig:
         plan.entries[:] = [e for e in plan.entries if e.index != 900]
 
 
+# The fake stream is served from the test's own event loop, which a loaded machine stalls for more
+# than the driver's 0.1 s (a real controller streams at 500 Hz from its own hardware): 0.122 s in a
+# CI run, during a move, raising StaleData in tests about something else. The freshness test sets
+# the driver's limit itself.
+RIG_FRESHNESS_S = 0.5
+
+
 def ur_robot(server: FakeURServer, world: SimWorld, **kw: Any) -> URRobot:
     """URRobot configured as the world's robot: same workspace and limits, the fake SDK."""
     p = world.params.robot
@@ -60,7 +67,7 @@ def ur_robot(server: FakeURServer, world: SimWorld, **kw: Any) -> URRobot:
         max_tcp_speed_mm_s=p.max_tcp_speed_mm_s, max_tcp_accel_mm_s2=p.max_tcp_accel_mm_s2,
         max_joint_speed_rad_s=p.max_joint_speed_rad_s,
         max_joint_accel_rad_s2=p.max_joint_accel_rad_s2,
-        sdk_module=FAKE_SDK, request_timeout_s=2.0, connect_timeout_s=5.0, freshness_s=0.1,
+        sdk_module=FAKE_SDK, request_timeout_s=2.0, connect_timeout_s=5.0, freshness_s=RIG_FRESHNESS_S,
     )
     args.update(kw)
     return URRobot(server.host, **args)
