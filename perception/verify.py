@@ -239,7 +239,7 @@ def compare_depth(
         "truncation": float(truncation),
         "depth_core_pixels": float(judgeable),
     }
-    if edge_band_px > 1:
+    if edge_band_px > 1 and judgeable < MIN_VISIBLE_PIXELS:  # only an outline-only pose is judged by it
         scores["seen_past_share"] = _seen_past_share(hit & inside, observed, R, tolerance_mm, edge_band_px)
     # the operator's support (4 px) must not reach a rendered depth step: across one the box mixes
     # two surfaces, and the observed side of it also the sensor's mixed pixels
@@ -474,7 +474,8 @@ def judge(scores: dict[str, float], spec: ModelSpec, limits: Limits = Limits()) 
     alone gives the segment's points."""
     failures = []
     max_rmse = max(spec.max_rmse_mm, limits.rmse_floor_mm)
-    if not outline_only(scores, limits):
+    by_outline = outline_only(scores, limits)
+    if not by_outline:
         failures += _depth_failures(scores, spec)
     elif scores["seen_past_share"] > spec.max_free_space_violation:
         failures.append(f"seen past the model beyond its edges {scores['seen_past_share']:.3f} > "
@@ -491,7 +492,7 @@ def judge(scores: dict[str, float], spec: ModelSpec, limits: Limits = Limits()) 
             f"pose weakly held by the data: rotation sigma {scores['rotation_sigma_deg']:.2f} deg > "
             f"{limits.max_rotation_sigma_deg:.2f} deg"
         )
-    if not outline_only(scores, limits) and scores.get("hidden_behind_ratio", 0.0) > spec.max_hidden_behind:
+    if not by_outline and scores.get("hidden_behind_ratio", 0.0) > spec.max_hidden_behind:
         failures.append(
             f"model behind the observed surface {scores['hidden_behind_ratio']:.3f} > {spec.max_hidden_behind:.3f}"
         )
