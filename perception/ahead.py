@@ -29,6 +29,8 @@ import queue
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 
+import numpy as np
+
 from perception.types import PartModel
 
 log = logging.getLogger(__name__)
@@ -72,6 +74,82 @@ def dumps(obj, models: Sequence[PartModel]) -> bytes:
 def loads(data: bytes, models: Sequence[PartModel]):
     """dumps' inverse: the models named are `models`' own objects."""
     return _ModelUnpickler(io.BytesIO(data), models).load()
+
+
+class Reads:
+    """The box of an image's pixels a task read through watch()'s views: rows v0:v1, columns
+    u0:u1, or None while nothing is read. A result that depends on the image only through those
+    reads is the same wherever the image is unchanged inside the box (inside: `same_inside`).
+
+    Why: a first match reads the other segments' foreground (where its outline cannot show) only
+    around its own part, but the frame's matcher relabels pixels anywhere as it cuts and joins.
+    Compared over the whole image, 11 of the worker's 40 results in time-of-flight clutter (seed
+    1, frames 0-9) were thrown away, all five of frame 8's; compared inside the box each task
+    read, 7 of 42."""
+
+    def __init__(self) -> None:
+        self.box: tuple[int, int, int, int] | None = None
+
+    def watch(self, image: np.ndarray) -> _Watched:
+        return _Watched(image, self)
+
+    def add(self, rows: tuple[int, int], cols: tuple[int, int]) -> None:
+        if rows[1] <= rows[0] or cols[1] <= cols[0]:
+            return  # nothing read
+        if self.box is None:
+            self.box = (*rows, *cols)
+            return
+        v0, v1, u0, u1 = self.box
+        self.box = (min(v0, rows[0]), max(v1, rows[1]), min(u0, cols[0]), max(u1, cols[1]))
+
+
+def same_inside(box: tuple[int, int, int, int] | None, a: np.ndarray, b: np.ndarray) -> bool:
+    """Are images a and b equal inside `box` (Reads.box; None: nothing was read, so yes)?"""
+    if box is None:
+        return True
+    v0, v1, u0, u1 = box
+    return bool(np.array_equal(a[v0:v1, u0:u1], b[v0:v1, u0:u1]))
+
+
+class _Watched:
+    """A 2-D image that can only be indexed, by a key of two slices, integers or integer arrays;
+    each read goes into its Reads. Any other use fails (TypeError): a read it could not bound
+    would make the box a lie, and a task that fails is done again by the matcher."""
+
+    def __init__(self, image: np.ndarray, reads: Reads):
+        self._image, self._reads = image, reads
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self._image.shape
+
+    def __array__(self, *args, **kwargs):
+        raise TypeError("a watched image is read by indexing, not as an array")
+
+    def __getitem__(self, key):
+        if not isinstance(key, tuple) or len(key) != 2 or self._image.ndim != 2:
+            raise TypeError(f"a watched image is read by (rows, columns) keys, not {key!r}")
+        self._reads.add(_extent(key[0], self._image.shape[0]), _extent(key[1], self._image.shape[1]))
+        return self._image[key]
+
+
+def _extent(index, size: int) -> tuple[int, int]:
+    """The rows (or columns) [first, last + 1) an index reads along an axis of `size`."""
+    if isinstance(index, slice):
+        start, stop, step = index.indices(size)
+        taken = range(start, stop, step)
+        return (min(taken), max(taken) + 1) if len(taken) else (0, 0)
+    if isinstance(index, (int, np.integer)):
+        k = int(index) + size if index < 0 else int(index)
+        return k, k + 1
+    index = np.asarray(index)
+    if index.dtype.kind not in "iu":
+        raise TypeError(f"a watched image is read by slices, integers or integer arrays, not {index.dtype}")
+    if not index.size:
+        return 0, 0
+    if index.min() < 0:
+        return 0, size  # (negative indices count from the end: the whole axis, to be safe)
+    return int(index.min()), int(index.max()) + 1
 
 
 def _picklable(runtime: dict) -> dict:

@@ -705,7 +705,7 @@ def match_segment(
     params: DetectParams,
     plane: Plane,
     noise: SensorNoise | None = None,
-    foreground_labels: np.ndarray | None = None,
+    blocked: np.ndarray | None = None,
     starts: Sequence[tuple[PartModel, coarse.Hypothesis]] | None = None,
     ransac: str = RANSAC_FALLBACK,
 ) -> tuple[Candidate | None, list[Candidate], dict[str, float]]:
@@ -715,8 +715,8 @@ def match_segment(
     starts with "segment larger"): it is clutter, touching parts, or a belt the plane removal did
     not catch, and matching it would only cost time. So is one whose footprint no model's top view
     explains (every yaw F1 below params.min_footprint_f1; reason starts with UNEXPLAINED).
-    foreground_labels: (H, W) int image, segment index + 1 on every segment's foreground pixels
-    (0 elsewhere); the other segments' pixels are where this one's outline cannot show.
+    blocked: (H, W) bool image, the other segments' foreground (_others), where this one's
+    outline cannot show; read only by indexing (perception.ahead.Reads can watch it).
     starts: coarse poses found elsewhere (perception.sweep's), refined and verified instead of the
     yaw search's and RANSAC's.
     ransac (with coarse_strategy "auto"): RANSAC_FALLBACK tries RANSAC's hypotheses where no yaw
@@ -727,7 +727,6 @@ def match_segment(
     timer = _Timer()
     cam_pos = T_base_camera[:3, 3]
     t = time.perf_counter()
-    blocked = None if foreground_labels is None else _others(foreground_labels, segment)
     # Next to a touching neighbour the fine fit can come out biased (a bracket on its side rolled
     # 1.0-1.2 deg about its long axis in stereo clutter). That used to be kept out by checking every
     # pixel there, without the edge band, which rejected 18 % of stereo clutter parts that were
@@ -1052,6 +1051,8 @@ class _FrameMatcher:
         self.rejected: list[tuple[SceneSegment, list[Candidate], dict]] = []
         # segments rejected by everything but RANSAC, which runs on them once the queue is empty
         self.ransac_later: list[_Work] = []
+        # in the second process: what its task read of the other segments' foreground
+        self.reads: ahead_mod.Reads | None = None
 
     def run(self) -> None:
         self._offer_first_matches()
@@ -1099,12 +1100,14 @@ class _FrameMatcher:
     def _from_ahead(self, task: int, segment: SceneSegment, labels: np.ndarray):
         """The second process's result of `task` on a segment offered with `labels`, or None. It
         stands only where every other segment's foreground is what it was then (`blocked`, in
-        match_segment): a piece cut since from a segment that overlapped this one would be new
-        outline where this one's cannot show."""
+        match_segment) in the box of it the task read: a piece cut since from a segment that
+        overlapped this one would be new outline where this one's cannot show."""
         out = self.ahead.take(task)
-        if out is None or not np.array_equal(_others(self.labels, segment), _others(labels, segment)):
+        if out is None:
             return None
-        result, timings = out
+        result, timings, box = out
+        if not ahead_mod.same_inside(box, _others(self.labels, segment), _others(labels, segment)):
+            return None
         for k, v in timings.items():
             if k in self.timings:
                 self.timings[k] += v
@@ -1305,7 +1308,7 @@ class _FrameMatcher:
         frame = _smear_frame(self.depth, self.camera, self.T_base_camera, self.seg)
         if frame is None or any(c.verdict.reason.startswith(AMBIGUOUS) for c in cands):
             return None
-        blocked = _others(self.labels, segment)
+        blocked = self._blocked(segment)
         t = time.perf_counter()
         ranked = sorted(cands, key=lambda c: -c.quality)
         out = smear.match([(c.model, c.T_base_part) for c in ranked], frame, blocked, segment.pixels)
@@ -1352,12 +1355,18 @@ class _FrameMatcher:
         hypotheses on their union."""
         best, cands, ms = match_segment(
             segment, self.depth, self.camera, self.T_base_camera, self.models, self.params, self.seg.plane,
-            self.seg.noise, self.labels, starts, ransac,
+            self.seg.noise, self._blocked(segment), starts, ransac,
         )
         for k, v in ms.items():
             if k in self.timings:
                 self.timings[k] += v
         return best, cands, ms
+
+    def _blocked(self, segment: SceneSegment):
+        """The other segments' foreground, where this one's outline cannot show; watched by
+        self.reads in the second process."""
+        blocked = _others(self.labels, segment)
+        return blocked if self.reads is None else self.reads.watch(blocked)
 
     def _accept(self, segment: SceneSegment, best: Candidate, ms: dict) -> None:
         self.claimed |= _silhouette_mask(best.verdict.rendering, self.claimed.shape, self.reach_px)
@@ -1516,7 +1525,8 @@ MATCH_STAGES = ("features", "coarse", "fine", "verify", "disambiguate", "claim",
 def _ahead_first_match(index, models, seg, depth, camera, T_base_camera, params, ransac, segments, labels, cut_depth):
     """Task `index` of perception.ahead's second process: the first match of the queued segment
     `index` (one of `segments`, offered with the frame's `labels` then and their works'
-    `cut_depth`), as the frame matcher makes it, with its stage times. Where that match rejects
+    `cut_depth`), as the frame matcher makes it, with its stage times and the box of the other
+    segments' foreground it read (perception.ahead.Reads). Where that match rejects
     the segment on a sensor that smears tall steps and the segment does not cut into pieces, the
     follow-up task is fitting it through the smear (_ahead_smeared_match), which the matcher does
     next unless the segment joins or carves. (A segment that cuts is matched as its pieces: its
@@ -1528,20 +1538,21 @@ def _ahead_first_match(index, models, seg, depth, camera, T_base_camera, params,
     if (best is None and "oversize_mm" not in ms and _smear_frame(depth, camera, T_base_camera, seg) is not None
             and not _cut_pieces(segment.pixels, depth.shape, params.min_cluster_points, cut_depth)[0]):
         follow_up = (ahead_mod.FOLLOW_UP + index, _ahead_smeared_match, (segment, labels, cands))
-    return ((best, cands, ms), ms), follow_up
+    return ((best, cands, ms), ms, matcher.reads.box), follow_up
 
 
 def _ahead_smeared_match(task, models, seg, depth, camera, T_base_camera, params, ransac, segment, labels, cands):
     """Follow-up task of _ahead_first_match: the segment fitted through the smear from its first
-    match's candidates (_FrameMatcher._match_smeared), with its stage times."""
+    match's candidates (_FrameMatcher._match_smeared), with its stage times and reads' box."""
     matcher = _ahead_matcher(seg, depth, camera, T_base_camera, models, params, labels)
     smeared = matcher._match_smeared(segment, cands)
-    return ((smeared,), matcher.timings), None
+    return ((smeared,), matcher.timings, matcher.reads.box), None
 
 
 def _ahead_matcher(seg, depth, camera, T_base_camera, models, params, labels) -> _FrameMatcher:
     matcher = _FrameMatcher(seg, depth, camera, T_base_camera, models, params, _stage_times())
     matcher.labels = labels
+    matcher.reads = ahead_mod.Reads()
     return matcher
 
 

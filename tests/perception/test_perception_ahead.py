@@ -85,6 +85,35 @@ def test_results_name_the_matchers_own_models(holder):
     assert back["best"] is models[1] and back["all"][0] is models[0]
 
 
+def test_reads_bound_every_read_of_a_watched_image():
+    image = np.arange(60).reshape(6, 10)
+    reads = ahead.Reads()
+    watched = reads.watch(image)
+    assert watched.shape == (6, 10) and reads.box is None
+    np.testing.assert_array_equal(watched[1:3, 2:5], image[1:3, 2:5])  # what is read is the image
+    assert reads.box == (1, 3, 2, 5)
+    watched[4, 0:0]  # an empty read reads nothing
+    assert reads.box == (1, 3, 2, 5)
+    assert watched[np.array([5, 2]), np.array([8, 9])].tolist() == [58, 29]
+    assert reads.box == (1, 6, 2, 10)
+    watched[0, :2]
+    assert reads.box == (0, 6, 0, 10)
+    other = ahead.Reads()
+    other.watch(image)[np.array([-1]), 3]  # from the end: the whole axis, to be safe
+    assert other.box == (0, 6, 3, 4)
+    for unbounded in (lambda w: w[image > 3], lambda w: w[2], lambda w: w & True, lambda w: np.asarray(w).sum()):
+        with pytest.raises(TypeError):
+            unbounded(ahead.Reads().watch(image))
+
+
+def test_images_are_compared_inside_the_box_read():
+    a = np.zeros((6, 10), dtype=bool)
+    b = a.copy()
+    b[5, 9] = True
+    assert ahead.same_inside((0, 5, 0, 10), a, b) and ahead.same_inside(None, a, b)
+    assert not ahead.same_inside((0, 6, 8, 10), a, b)
+
+
 # --- the frame matcher with the worker -----------------------------------------------------------
 
 
@@ -120,6 +149,49 @@ def test_a_frame_matched_with_the_second_process_gives_the_same_detections(holde
     assert taken["offered"] >= 1
     if profile == "tof":
         assert taken["follow_up"] >= 1
+    assert len(alone.detections) == len(both.detections) == len(scene.parts)
+    for (name_a, T_a), (name_b, T_b) in zip(_detections(alone), _detections(both), strict=True):
+        assert name_a == name_b
+        np.testing.assert_allclose(T_a, T_b, atol=1e-9)
+    assert [r.reason for r in alone.rejections] == [r.reason for r in both.rejections]
+
+
+def test_a_workers_result_stands_where_pixels_it_never_read_were_relabelled(holder, monkeypatch):
+    """Time of flight seed 1 scene 0: the matcher joins two pieces of one segment with a neighbour
+    whose foreground takes belt pixels beside them, after the worker matched the frame's other
+    segments. Compared over the whole image (the precondition), those results were thrown away;
+    compared inside the box each match read, more of them stand, with the same detections."""
+    scene = pb.make_scene(0, "clutter", holder, "tof", 1)
+    params = D.DetectParams(**{**pb.DETECT_PARAMS.__dict__, "seed": 1})
+    D.prepare_models(holder.models)
+    offer, from_ahead = D._FrameMatcher._offer_first_matches, D._FrameMatcher._from_ahead
+    used = []
+
+    def offer_then_wait(self):
+        offer(self)
+        time.sleep(8.0)  # the worker matches every offered segment before the matcher starts
+
+    def counted(self, task, segment, labels):
+        out = from_ahead(self, task, segment, labels)
+        used.append(out is not None)
+        return out
+
+    def run(worker=None):
+        return D.detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, params,
+                        expected_plane=pb.BELT, ahead=worker)
+
+    alone = run()
+    monkeypatch.setattr(D._FrameMatcher, "_offer_first_matches", offer_then_wait)
+    monkeypatch.setattr(D._FrameMatcher, "_from_ahead", counted)
+    with ahead.AheadWorker(holder.models) as worker:
+        assert worker.wait_ready()
+        with monkeypatch.context() as m:
+            m.setattr(ahead, "same_inside", lambda box, a, b: np.array_equal(a, b))
+            run(worker)
+        used_whole, used[:] = sum(used), []
+        both = run(worker)
+        used_box = sum(used)
+    assert used_box > used_whole, (used_box, used_whole)
     assert len(alone.detections) == len(both.detections) == len(scene.parts)
     for (name_a, T_a), (name_b, T_b) in zip(_detections(alone), _detections(both), strict=True):
         assert name_a == name_b

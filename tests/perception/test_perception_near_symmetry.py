@@ -76,11 +76,10 @@ def test_hidden_corners_are_rejected_as_ambiguous_never_turned(plate):
         T, points, depth = _scene(plate, np.radians(yaw_deg), seed=int(yaw_deg), hide_corners=True)
         seg = segment_scene(points, depth, CAMERA, T_BASE_CAMERA, PARAMS, None, OVERSIZE_RATIO * plate.diameter)
         assert len(seg.segments) == 1
-        labels = np.zeros(depth.shape, dtype=np.int32)
-        labels[~np.isfinite(depth)] = 7  # "another segment" where the returns are missing
-        labels.ravel()[seg.segments[0].pixels] = 1
+        blocked = ~np.isfinite(depth)  # "another segment" where the returns are missing
+        blocked.ravel()[seg.segments[0].pixels] = False
         best, cands, _ = match_segment(seg.segments[0], depth, CAMERA, T_BASE_CAMERA, [plate], PARAMS, seg.plane,
-                                       seg.noise, labels)
+                                       seg.noise, blocked)
         if best is not None:
             t_mm, r_deg = pose_error(best.T_base_part, T)
             assert t_mm < 1.0 and r_deg < 1.0, "a half-turned plate was accepted"
