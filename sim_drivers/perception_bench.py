@@ -33,7 +33,9 @@ JSON report (``cell bench perception --json``), top level: ``profile``, ``scenes
 ``single_scenes``, ``clutter_scenes``, ``seed``, ``second_process`` (whether perception.ahead's
 worker matched segments ahead: then the per-stage times add up both processes' work, while
 ``ms_per_part`` stays wall time), ``models``, ``model_prep_ms`` (once, not in the per-part
-times; with the second process, its preparation too), ``wall_s``, ``criteria``,
+times; with the second process, its preparation too), ``wall_s``, ``machine_check_s`` (seconds a
+fixed 10^7-step Python loop took before the scenes: how fast the machine was, since shared
+machines vary by 2x and the times with them), ``criteria``,
 ``speedup_vs_baseline`` (baseline median ms per part / cellctl's), ``failures`` (up to 200
 records per method: method, scene kind and index, part, outcome, errors, the pipeline's
 rejection reasons), and ``methods``: per method (``cellctl``,
@@ -43,7 +45,10 @@ share of parts that were rejected and whose true pose fails verification too),
 ``rejected_truth_ambiguous_rate`` (cellctl: rejected parts whose true pose verifies, but so does
 a twin of it, near-symmetric or its half turn on the belt seen alike; the rest of
 ``rejected_rate`` are parts the data support and the pipeline missed), ``t_err_mm`` / ``r_err_deg`` / ``add_mm`` / ``adds_mm`` as {median, p95, max},
-``ms_per_part`` / ``ms_per_frame`` as {median, p95}, ``stages_ms`` (per stage, per frame,
+``ms_per_part`` / ``ms_per_frame`` as {median, p95}, ``cpu_ms_per_part`` (cellctl: this process's
+CPU time per part, all its threads, {median, p95}: steadier than wall time where other machines
+share the cores, so two versions compare by it in ``--one-process`` runs; the second process's
+own is not in it), ``stages_ms`` (per stage, per frame,
 {median, p95}), ``by_kind`` (single / clutter: the same rates and errors),
 ``by_part`` (per part type), ``rejection_reasons`` (cellctl: per criterion, how many
 rejections of parts it failed; the most frequent ten).
@@ -515,6 +520,8 @@ def _summary(rows: list[dict]) -> dict:
         "ms_per_part": _stats([r["ms"] / max(r["n_parts"], 1) for r in rows], ("median", "p95")),
         "ms_per_frame": _stats([r["ms"] for r in rows], ("median", "p95")),
     }
+    if rows and all("cpu_ms" in r for r in rows):
+        out["cpu_ms_per_part"] = _stats([r["cpu_ms"] / max(r["n_parts"], 1) for r in rows], ("median", "p95"))
     if any("truth_unsupported" in r for r in rows):
         # rejected parts whose true pose fails verification too: the data do not support them;
         # or passes, but a near-symmetric twin of it too: the data cannot tell them apart
@@ -536,7 +543,7 @@ def _method_summary(rows: list[dict]) -> dict:
                 "errors": [e for e in r["errors"] if e["part"] == name]} for r in rows]
         s = _summary(sub)
         # (the truth check counts per scene, not per part type)
-        for k in ("ms_per_part", "ms_per_frame", "false_positives", "distractors_accepted",
+        for k in ("ms_per_part", "cpu_ms_per_part", "ms_per_frame", "false_positives", "distractors_accepted",
                   "rejected_truth_unsupported_rate", "rejected_truth_ambiguous_rate"):
             s.pop(k, None)
         out["by_part"][name] = s
@@ -581,11 +588,12 @@ def _run_scenes(config: BenchConfig, models: _Models, model_ms: float, ahead, pr
     # one camera through the run, as in a cell: a frame too plain to measure its smear takes the
     # band from the frames before
     band_memory = EdgeBandMemory()
+    machine_check_s = machine_check()
     t_run = time.perf_counter()
     for kind, i in plan:
         scene = make_scene(i, kind, models, config.profile, config.seed)
         params = DetectParams(**{**DETECT_PARAMS.__dict__, "seed": config.seed})
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         try:
             res = detect(scene.points_camera, scene.depth, CAMERA, T_BASE_CAMERA, models.models, params,
                          expected_plane=BELT, ahead=ahead, band_memory=band_memory)
@@ -595,10 +603,10 @@ def _run_scenes(config: BenchConfig, models: _Models, model_ms: float, ahead, pr
         except Exception as exc:  # a crash is a benchmark finding, not the end of the run
             log.exception("cellctl crashed on %s scene %d", kind, i)
             dets, stages, reasons = [], {}, [f"crash: {type(exc).__name__}: {exc}"]
-        ms = (time.perf_counter() - t0) * 1e3
+        ms, cpu_ms = (time.perf_counter() - t0) * 1e3, (time.process_time() - cpu0) * 1e3
         s = score_scene(scene, dets, models)
         unsupported, ambiguous = _truth_check(scene, s, models, params, band_memory.band_px)
-        rows["cellctl"].append({**s, "ms": ms, "n_parts": len(scene.parts), "stages": stages, "kind": kind,
+        rows["cellctl"].append({**s, "ms": ms, "cpu_ms": cpu_ms, "n_parts": len(scene.parts), "stages": stages, "kind": kind,
                                 "reasons": [r.split(": ", 1)[-1] for r in reasons],
                                 "truth_unsupported": unsupported, "truth_ambiguous": ambiguous})
         _note_failures(failures["cellctl"], "cellctl", scene, s, reasons)
@@ -625,6 +633,7 @@ def _run_scenes(config: BenchConfig, models: _Models, model_ms: float, ahead, pr
         "models": [m.name for m in models.models],
         "model_prep_ms": model_ms,
         "wall_s": time.perf_counter() - t_run,
+        "machine_check_s": machine_check_s,
         "criteria": {"success_t_mm": SUCCESS_MM, "success_r_deg": SUCCESS_DEG, "on_part_ratio": ON_PART_RATIO},
         "methods": {m: _method_summary(r) for m, r in rows.items() if r},
         "failures": [f for m in failures.values() for f in m[:FAILURES_KEPT]],
@@ -633,6 +642,19 @@ def _run_scenes(config: BenchConfig, models: _Models, model_ms: float, ahead, pr
     b = report["methods"].get("baseline", {}).get("ms_per_part", {}).get("median")
     report["speedup_vs_baseline"] = (b / c) if (b and c) else None
     return report
+
+
+MACHINE_CHECK_STEPS = 10**7
+
+
+def machine_check() -> float:
+    """Seconds a fixed pure-Python loop takes: how fast this machine was during the run. Shared
+    machines vary (the same bench ran at 0.38 and at 0.8 s here, and its ms with them), so two
+    runs' times compare only beside their checks."""
+    t = time.perf_counter()
+    for _ in range(MACHINE_CHECK_STEPS):
+        pass
+    return time.perf_counter() - t
 
 
 FAILURES_KEPT = 200  # per method in the JSON (the baseline's used to crowd out the pipeline's)
@@ -727,6 +749,13 @@ def format_report(report: dict) -> str:
                          f"verifies as well: {100 * ambiguous:.1f}%")
         if m.get("rejection_reasons"):
             lines.append(f"{name} rejection reasons: " + "; ".join(f"{k} x{v}" for k, v in m["rejection_reasons"].items()))
+    cpu = methods.get("cellctl", {}).get("cpu_ms_per_part")
+    if cpu is not None:
+        lines += ["", f"cellctl CPU ms per part, this process (all its threads), median / p95: "
+                      f"{_f(cpu['median'], 0)} / {_f(cpu['p95'], 0)}"
+                      + ("" if not report.get("second_process") else " (the second process's own not counted)")]
+    if report.get("machine_check_s") is not None:
+        lines.append(f"machine check: a {MACHINE_CHECK_STEPS:.0e}-step Python loop took {report['machine_check_s']:.2f} s")
     sp = report.get("speedup_vs_baseline")
     lines += ["", f"speed-up vs baseline (median ms per part): {_f(sp, 2)}x"]
     return "\n".join(lines)

@@ -46,6 +46,12 @@ def test_report_shape(report, tmp_path):
         report["methods"]["cellctl"]["stages_ms"]
     )
     assert report["speedup_vs_baseline"] > 0
+    cpu = report["methods"]["cellctl"]["cpu_ms_per_part"]
+    assert set(cpu) == {"median", "p95"} and cpu["median"] > 0
+    assert "cpu_ms_per_part" not in report["methods"]["baseline"]  # (timed apart: wall only)
+    assert report["machine_check_s"] > 0
+    text = pb.format_report(report)
+    assert "CPU ms per part" in text and "machine check" in text
     path = tmp_path / "bench.json"
     pb.write_json(report, path)
     assert json.loads(path.read_text())["methods"]["cellctl"]["success_rate"] == report["methods"]["cellctl"]["success_rate"]
