@@ -33,9 +33,9 @@ JSON report (``cell bench perception --json``), top level: ``profile``, ``scenes
 ``single_scenes``, ``clutter_scenes``, ``seed``, ``second_process`` (whether perception.ahead's
 worker matched segments ahead: then the per-stage times add up both processes' work, while
 ``ms_per_part`` stays wall time), ``models``, ``model_prep_ms`` (once, not in the per-part
-times; with the second process, its preparation too), ``wall_s``, ``machine_check_s`` (seconds a
-fixed 10^7-step Python loop took before the scenes: how fast the machine was, since shared
-machines vary by 2x and the times with them), ``criteria``,
+times; with the second process, its preparation too), ``wall_s``, ``machine_check_s`` ({before, after}:
+seconds a fixed 10^7-step Python loop took before and after the scenes; how fast the machine
+was, since a shared machine's speed varies by 2x and the times with it), ``criteria``,
 ``speedup_vs_baseline`` (baseline median ms per part / cellctl's), ``failures`` (up to 200
 records per method: method, scene kind and index, part, outcome, errors, the pipeline's
 rejection reasons), and ``methods``: per method (``cellctl``,
@@ -588,7 +588,7 @@ def _run_scenes(config: BenchConfig, models: _Models, model_ms: float, ahead, pr
     # one camera through the run, as in a cell: a frame too plain to measure its smear takes the
     # band from the frames before
     band_memory = EdgeBandMemory()
-    machine_check_s = machine_check()
+    check_before = machine_check()
     t_run = time.perf_counter()
     for kind, i in plan:
         scene = make_scene(i, kind, models, config.profile, config.seed)
@@ -633,7 +633,7 @@ def _run_scenes(config: BenchConfig, models: _Models, model_ms: float, ahead, pr
         "models": [m.name for m in models.models],
         "model_prep_ms": model_ms,
         "wall_s": time.perf_counter() - t_run,
-        "machine_check_s": machine_check_s,
+        "machine_check_s": {"before": check_before, "after": machine_check()},
         "criteria": {"success_t_mm": SUCCESS_MM, "success_r_deg": SUCCESS_DEG, "on_part_ratio": ON_PART_RATIO},
         "methods": {m: _method_summary(r) for m, r in rows.items() if r},
         "failures": [f for m in failures.values() for f in m[:FAILURES_KEPT]],
@@ -754,8 +754,10 @@ def format_report(report: dict) -> str:
         lines += ["", f"cellctl CPU ms per part, this process (all its threads), median / p95: "
                       f"{_f(cpu['median'], 0)} / {_f(cpu['p95'], 0)}"
                       + ("" if not report.get("second_process") else " (the second process's own not counted)")]
-    if report.get("machine_check_s") is not None:
-        lines.append(f"machine check: a {MACHINE_CHECK_STEPS:.0e}-step Python loop took {report['machine_check_s']:.2f} s")
+    check = report.get("machine_check_s")
+    if check is not None:
+        lines.append(f"machine check: a {MACHINE_CHECK_STEPS:.0e}-step Python loop took {check['before']:.2f} s "
+                     f"before the scenes, {check['after']:.2f} s after")
     sp = report.get("speedup_vs_baseline")
     lines += ["", f"speed-up vs baseline (median ms per part): {_f(sp, 2)}x"]
     return "\n".join(lines)

@@ -49,7 +49,7 @@ def test_report_shape(report, tmp_path):
     cpu = report["methods"]["cellctl"]["cpu_ms_per_part"]
     assert set(cpu) == {"median", "p95"} and cpu["median"] > 0
     assert "cpu_ms_per_part" not in report["methods"]["baseline"]  # (timed apart: wall only)
-    assert report["machine_check_s"] > 0
+    assert set(report["machine_check_s"]) == {"before", "after"} and min(report["machine_check_s"].values()) > 0
     text = pb.format_report(report)
     assert "CPU ms per part" in text and "machine check" in text
     path = tmp_path / "bench.json"
