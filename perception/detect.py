@@ -1315,8 +1315,9 @@ class _FrameMatcher:
         self.timings["smear"] += (time.perf_counter() - t) * 1e3
         if out is None or not out.verdict.accepted:
             t = time.perf_counter()
-            placed = sweep.placements(self.models, self.depth, self.camera, self.T_base_camera, self.seg.plane,
-                                      segment.pixels, smear.first_sigma_px(frame.edge_band_px))
+            placed = sweep.worth_fitting(sweep.placements(self.models, self.depth, self.camera, self.T_base_camera,
+                                                          self.seg.plane, segment.pixels,
+                                                          smear.first_sigma_px(frame.edge_band_px)))
             self.timings["sweep"] += (time.perf_counter() - t) * 1e3
             sharp = self._match_placed(segment, placed)
             if sharp is not None:

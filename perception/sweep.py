@@ -53,6 +53,7 @@ TALL_MM = 15.0  # a face is swept only if the model stands this high on it (as s
 MIN_HEIGHT_SHARE, HEIGHT_SLACK_MM = 0.7, 6.0
 MIN_ON_SEGMENT = 0.2  # share of a placement's footprint on the segment's own pixels
 PLACEMENTS = 4  # distinct placements returned, best first
+STANDS_OUT = 1.4  # the third-best misfit over the best's, below which only the best is fitted
 SAME_MM, SAME_DEG = 4.0, 12.0  # placements this close are one (neighbouring turns of one peak)
 SOURCE = "sweep"
 
@@ -272,6 +273,20 @@ def placements(
         if len(out) >= PLACEMENTS:
             break
     return out
+
+
+def worth_fitting(placed: list[Placement]) -> list[Placement]:
+    """The placements to fit from: all of them where the best stands out, else the best alone.
+
+    On a distractor's top (a box, a cylinder) every turn of every face fits about equally badly.
+    Measured on time-of-flight clutter (demo parts, seeds 0-1, 20 frames each): of 50 sweeps, the
+    29 whose third-best misfit was within 1.23x of the best led to no part (41 of the 77 s their
+    smeared path took); every sweep that led to a part had it at 1.61x or more (30 more frames a
+    seed: 1.61x). A part that looks alike at every turn (nearly round) places alike too: its best
+    placement is still fitted."""
+    if len(placed) >= 3 and placed[2].mse < STANDS_OUT * placed[0].mse:
+        return placed[:1]
+    return placed
 
 
 def _could_show(top_mm: float, shown_mm: float) -> bool:

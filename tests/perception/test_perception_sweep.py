@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from perception_scenes import bench_outcomes
+from perception_scenes import assert_every_part_found_and_nothing_else, bench_outcomes
 from scipy import ndimage
 
 from perception import detect as D
@@ -137,3 +137,38 @@ def test_two_touching_brackets_in_one_segment_are_each_swept_and_found(holder):
     assert result.timings_ms["sweep"] > 0.0
     sharp = [d for d in result.detections if d.part_name == BRACKET and "smear_sigma_px" not in d.scores]
     assert len(sharp) >= 2, "judged by the normal verification, not through the smear"
+
+
+def _placed(*mse):
+    return [sweep.Placement(None, np.eye(4), m) for m in mse]
+
+
+def test_only_the_best_of_placements_that_fit_alike_is_fitted():
+    flat = _placed(60.0, 61.0, 62.0, 75.0)
+    assert sweep.worth_fitting(flat) == flat[:1]
+    standing_out = _placed(94.8, 137.4, 153.1, 184.6)  # a bracket found so (time of flight, seed 1)
+    assert sweep.worth_fitting(standing_out) == standing_out
+    two = _placed(50.0, 51.0)
+    assert sweep.worth_fitting(two) == two  # too few to tell
+    assert sweep.worth_fitting([]) == []
+
+
+def test_a_distractors_flat_placements_cost_one_fit_and_change_no_outcome(holder, monkeypatch):
+    """Time-of-flight clutter, seed 1, scene 8: five parts, and two distractors' segments whose
+    sweeps place every turn alike (third-best misfit within 1.1x of the best). Fitted from their
+    best placement alone, the frame's outcome is the one fitting from every placement gave."""
+    scene = pb.make_scene(8, "clutter", holder, "tof", 1)
+    fits, real_fit = [], smear.fit
+    monkeypatch.setattr(smear, "fit", lambda *a, **k: fits.append(1) or real_fit(*a, **k))
+    with monkeypatch.context() as m:
+        m.setattr(sweep, "worth_fitting", lambda placed: placed)
+        every, scored_every, outcomes_every = bench_outcomes(scene, holder, seed=1)
+    fits_every, fits[:] = len(fits), []
+    result, scored, outcomes = bench_outcomes(scene, holder, seed=1)
+    assert_every_part_found_and_nothing_else(scored_every, outcomes_every)  # precondition
+    assert outcomes == outcomes_every
+    assert_every_part_found_and_nothing_else(scored, outcomes)
+    for a, b in zip(every.detections, result.detections, strict=True):
+        assert a.part_name == b.part_name
+        np.testing.assert_allclose(a.T_base_part, b.T_base_part, atol=1e-9)
+    assert len(fits) < fits_every, (len(fits), fits_every)
