@@ -649,7 +649,7 @@ MACHINE_CHECK_STEPS = 10**7
 
 def machine_check() -> float:
     """Seconds a fixed pure-Python loop takes: how fast this machine was during the run. Shared
-    machines vary (the same bench ran at 0.38 and at 0.8 s here, and its ms with them), so two
+    machines vary (this loop took 0.22-0.85 s on one, and the bench's ms moved with it), so two
     runs' times compare only beside their checks."""
     t = time.perf_counter()
     for _ in range(MACHINE_CHECK_STEPS):

@@ -153,7 +153,7 @@ def test_only_the_best_of_placements_that_fit_alike_is_fitted():
     assert sweep.worth_fitting([]) == []
 
 
-def test_a_distractors_flat_placements_cost_one_fit_and_change_no_outcome(holder, monkeypatch):
+def test_a_distractors_flat_placements_cost_fewer_fits_and_change_no_outcome(holder, monkeypatch):
     """Time-of-flight clutter, seed 1, scene 8: five parts, and two distractors' segments whose
     sweeps place every turn alike (third-best misfit within 1.1x of the best). Fitted from their
     best placement alone, the frame's outcome is the one fitting from every placement gave."""
