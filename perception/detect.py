@@ -925,6 +925,13 @@ TRIM_SHARE = 0.1  # a rejected segment this much claimed by parts found since is
 # rendered part agrees with the depth, no part claims, and another segment has) waits for the rest of
 # the frame: the segment holding the rest may find it better
 FRAGMENT_SHARE = 0.5
+# another unclaimed segment this much inside the silhouette of a part found is a piece of it
+# (_FrameMatcher._with_its_fragments)
+FRAGMENT_INSIDE_SHARE = 0.5
+# ... and refitted with them only where they hold this share of the union or more: on time of
+# flight (seed 0, 20 cluttered frames) 17 parts found had such fragments, all slivers of 13 % or
+# less, and refitted none moved 0.5 mm; the two Z brackets the refit is for had 43-47 %
+FRAGMENTS_MIN_ADDED = 0.25
 
 
 def _share_claimed(pixels: np.ndarray, claimed: np.ndarray) -> float:
@@ -1242,7 +1249,51 @@ class _FrameMatcher:
         if not work.deferred and self._seen_mostly_elsewhere(work.segment, found):
             self.later.append(replace(work, deferred=True))
             return []
+        whole = self._with_its_fragments(work.segment, found)
+        if whole is not None:
+            segment, refitted, refit_ms = whole
+            return self._accept_rest(segment, refitted, refit_ms, segment.pixels)
         return self._accept_rest(work.segment, found, ms, work.segment.pixels)
+
+    def _with_its_fragments(self, segment: SceneSegment, found: Candidate
+                            ) -> tuple[SceneSegment, Candidate, dict] | None:
+        """The part found on a segment that holds only some of it, fitted again from its pose on
+        that segment together with the other unclaimed segments its silhouette holds most of
+        (FRAGMENT_INSIDE_SHARE: pieces of the same part) where they add FRAGMENTS_MIN_ADDED of the
+        union or more, and accepted there; or None (no such fragments, or not accepted on the
+        union: then the pose found stands, as before).
+
+        A fragment's outline is blocked for the segment beside it (where its own outline cannot
+        show), so a fit on one piece has only that piece's outline: structured light clutter,
+        seed 2, cut two Z brackets in two, and on one piece each was accepted 1.1 and 1.3 mm
+        along its web, every criterion passed (outline error 0.20-0.32 mm, coverage 0.92-0.96).
+        Refitted on both pieces from there, each came to the truth."""
+        rendering = found.verdict.rendering
+        if rendering is None:
+            return None
+        inside = _silhouette_mask(rendering, self.claimed.shape, 0).ravel()
+        fragments = []
+        for label in np.unique(self.labels.ravel()[np.flatnonzero(inside)]):
+            other = self.by_label.get(int(label))
+            if other is None or other is segment or _found_already(other.pixels, self.claimed):
+                continue
+            if inside[other.pixels].mean() >= FRAGMENT_INSIDE_SHARE:
+                fragments.append(other)
+        if not fragments:
+            return None
+        union = np.unique(np.concatenate([segment.pixels, *(f.pixels for f in fragments)]))
+        union = union[~self.claimed.ravel()[union]]
+        if np.isin(union, segment.pixels, assume_unique=True).mean() > 1.0 - FRAGMENTS_MIN_ADDED:
+            return None
+        saved = self.labels.ravel()[union].copy()
+        built = self._build([union], union)
+        if built:
+            start = coarse.Hypothesis(found.T_base_part, found.quality, found.source)
+            refitted, _, refit_ms = self._match_segment(built[0], [(found.model, start)])
+            if refitted is not None:
+                return built[0], refitted, refit_ms
+        self.labels.ravel()[union] = saved
+        return None
 
     def _seen_mostly_elsewhere(self, segment: SceneSegment, found: Candidate) -> bool:
         """Is less than FRAGMENT_SHARE of what the camera sees of the part found in its segment?

@@ -160,6 +160,25 @@ def beside_a_grazing_face(model: PartModel, camera_in_part: np.ndarray, idx: np.
     return ~_silhouette_candidates(model.edge_points[idx], model.edge_face_normals[idx], cam, True, _cosines())
 
 
+# a scene outline point this much nearer a left-out silhouette edge than any kept one is that
+# edge's (a corner where the two meet, or a start a millimetre off, leaves it between them)
+LEFT_OUT_NEARER = 0.5
+
+
+def _outline_of_a_left_out_edge(left_out_grid, b: np.ndarray, dist_kept: np.ndarray, gate: float) -> np.ndarray:
+    """Which scene outline points b are a left-out edge's, not the kept edge dist_kept away.
+
+    Matched to the next edge instead, they pull the fit: a Z bracket on its side shows its 3 mm
+    top edges beside walls at grazing incidence, and the outline along them was matched to the
+    edge across the sheet, inside the 4 mm first gate; it pulled the fit 3.25 mm off even from
+    the true pose (structured light clutter, seed 0, scene 16). Not every point nearest a
+    left-out edge, though: an L bracket seen past its walls had 896 of its 1367 points so, most
+    of them between a left-out and a kept edge, and without them its fit from a start 1.6 mm off
+    stayed there (seed 0, scene 10)."""
+    dist_left_out, _ = neighbours.nearest_within(left_out_grid, b, gate)
+    return dist_left_out < LEFT_OUT_NEARER * dist_kept
+
+
 def outer_silhouette(model: PartModel, camera_in_part: np.ndarray, e: np.ndarray, m: np.ndarray, step_mm: float = 0.3) -> np.ndarray:
     """Which silhouette samples border the background (the ray just beside them misses the part).
 
@@ -417,7 +436,11 @@ def refine(
             # contour: scene silhouette points against the model's silhouette edges for this pose
             if len(e_gate):
                 if np.linalg.norm(cam - silhouette_from) > SILHOUETTE_REUSE_MM:
-                    e, m, sil_idx = silhouette_edges(model, cam, leave_out_grazing=sharp)
+                    e, m, sil_idx = silhouette_edges(model, cam)
+                    # a sharp outline beside a grazing face is left out (beside_a_grazing_face)
+                    left_out = beside_a_grazing_face(model, cam, sil_idx) if sharp else np.zeros(len(e), dtype=bool)
+                    left_out_grid = neighbours.radius_grid(e[left_out], max(gates_mm)) if left_out.any() else None
+                    e, m, sil_idx = e[~left_out], m[~left_out], sil_idx[~left_out]
                     silhouette_from = cam
                     # cells as wide as the widest gate serve every gate of the schedule
                     sil_grid = neighbours.radius_grid(e, max(gates_mm)) if len(e) else None
@@ -425,6 +448,8 @@ def refine(
                     b = transform_points(T_part_base, e_gate)
                     dist, j = neighbours.nearest_within(sil_grid, b, gate)
                     okc = np.isfinite(dist)
+                    if left_out_grid is not None:
+                        okc &= ~_outline_of_a_left_out_edge(left_out_grid, b, dist, gate)
                     c_in = int(okc.sum())
                     if c_in >= 6:
                         mm = m[j[okc]]

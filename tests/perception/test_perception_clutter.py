@@ -228,15 +228,19 @@ def _claim_less_what_is_in_front(self, segment, best, ms):
     self.accepted.append((segment, best, ms))
 
 
-def _sliver_scene_outcomes(holder, wait: bool, screen: bool):
+def _sliver_scene_outcomes(holder, wait: bool, screen: bool, refit: bool = False):
     """Stereo clutter, seed 1, scene 22, with _claim_less_what_is_in_front as the claim: the score
-    and the outcomes, with the wait for a fragment's part and the screen of segments no model
-    explains each kept or left out."""
+    and the outcomes, with the wait for a fragment's part, the screen of segments no model
+    explains and the refit of a part found on a piece with its other pieces each kept or left
+    out (the refit left out unless asked for: it finds this bracket too, and these tests are about
+    the other two)."""
     scene = pb.make_scene(22, "clutter", holder, "stereo", 1)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(D._FrameMatcher, "_accept", _claim_less_what_is_in_front)
         if not wait:
             mp.setattr(D._FrameMatcher, "_seen_mostly_elsewhere", lambda self, segment, found: False)
+        if not refit:
+            mp.setattr(D._FrameMatcher, "_with_its_fragments", lambda *args: None)
         if not screen:
             mp.setattr(pb, "DETECT_PARAMS", replace(pb.DETECT_PARAMS, min_footprint_f1=0.0))
         _, scored, outcomes = bench_outcomes(scene, holder, 1)
@@ -255,6 +259,14 @@ def test_a_part_found_on_a_fragment_of_it_waits_for_the_segment_with_the_rest(ho
     _, unguarded = _sliver_scene_outcomes(holder, wait=False, screen=False)
     scored, outcomes = _sliver_scene_outcomes(holder, wait=True, screen=False)
     assert "accepted_wrong" in unguarded.values(), "precondition: a part accepted wrong on a fragment of it"
+    assert_every_part_found_and_nothing_else(scored, outcomes)
+
+
+def test_a_part_found_on_a_fragment_of_it_is_fitted_again_with_the_rest(holder):
+    """The wait's scene without the wait: the bracket accepted 0.76 mm and 2.1 deg off on its end
+    is fitted again from there on its end and the segment holding the rest (which its silhouette
+    holds most of), and found right."""
+    scored, outcomes = _sliver_scene_outcomes(holder, wait=False, screen=False, refit=True)
     assert_every_part_found_and_nothing_else(scored, outcomes)
 
 

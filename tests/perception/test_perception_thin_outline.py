@@ -12,7 +12,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from perception_scenes import REPO, bench_outcomes
+from perception_scenes import REPO, assert_every_part_found_and_nothing_else, bench_outcomes
 
 from perception import verify
 from perception.types import Camera, Plane
@@ -113,3 +113,70 @@ def test_judged_by_its_outline_a_sheet_is_never_accepted_half_turned(z_bracket, 
         assert "accepted_wrong" in outcomes(), "precondition: accepted half turned on its outline alone"
     found = outcomes()
     assert "accepted_wrong" not in found and "success" in found, found
+
+
+def _segment_holding(scene, holder, object_id: int):
+    """The frame's segmentation as detection makes it, and its segment holding most of the object."""
+    from perception.detect import OVERSIZE_RATIO, segment_scene
+    from sim_drivers import perception_bench as pb
+
+    largest = max(m.diameter for m in holder.models)
+    seg = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS, pb.BELT,
+                        OVERSIZE_RATIO * largest, holder.models)
+    ids = scene.object_ids.ravel()
+    return seg, max(seg.segments, key=lambda s: int(np.count_nonzero(ids[s.pixels] == object_id)))
+
+
+def test_a_sheet_on_its_side_is_not_pulled_across_its_thickness(z_bracket):
+    """Structured light clutter, seed 0, scene 16: a bracket on its side, far off the optical axis,
+    shows its 3 mm top edges, and the walls below them at grazing incidence (mostly no returns).
+    Beside a grazing face the model's outline is left out of the fit (the sensor returns some of
+    the face), and the scene's outline points along it are 3 mm from the edge across the sheet:
+    matched there, inside the 4 mm first gate, they pulled the fit 3.25 mm off even from the true
+    pose, and the bracket was rejected. The points nearest a left-out edge are left out too."""
+    from scipy.spatial import cKDTree
+
+    from perception import fine
+    from perception.geometry import invert, transform_points
+    from sim_drivers import perception_bench as pb
+
+    scene = pb.make_scene(16, "clutter", z_bracket, "structured_light", 0)
+    truth = next(t for t in scene.parts if t.object_id == 7)
+    model = z_bracket.by_name[truth.name]
+    seg, segment = _segment_holding(scene, z_bracket, truth.object_id)
+    # the mechanism: a good share of the outline points lie nearest a left-out edge, and within the
+    # first gate of a kept one
+    cam = transform_points(invert(truth.T_base_object), pb.T_BASE_CAMERA[:3, 3][None])[0]
+    e, _, idx = fine.silhouette_edges(model, cam)
+    left_out = fine.beside_a_grazing_face(model, cam, idx)
+    observed = transform_points(invert(truth.T_base_object), segment.edges.points)
+    nearest = cKDTree(e).query(observed)[1]
+    to_kept = cKDTree(e[~left_out]).query(observed[left_out[nearest]])[0]
+    assert np.count_nonzero((to_kept > 2.0) & (to_kept < 4.0)) > 0.1 * len(observed)
+    fit = fine.refine(segment.surface, segment.edges, model, truth.T_base_object, pb.T_BASE_CAMERA,
+                      gates_mm=(4.0, 2.0, 1.0), belt=seg.plane, rest_sigma_mm=pb.DETECT_PARAMS.rest_prior_sigma_mm)
+    shift = np.linalg.norm(transform_points(fit.T_base_part, model.points.mean(axis=0)[None])
+                           - transform_points(truth.T_base_object, model.points.mean(axis=0)[None]))
+    assert shift < 0.1, shift
+    assert_every_part_found_and_nothing_else(*bench_outcomes(scene, z_bracket)[1:])
+
+
+@pytest.mark.parametrize("index", [10, 42])
+def test_a_part_found_on_one_of_its_pieces_is_fitted_again_with_the_others(z_bracket, monkeypatch, index):
+    """Structured light clutter, seed 2: the image split cut a bracket in two. A piece's outline is
+    blocked where its other piece lies, so a fit on one piece has only that piece's outline, and
+    it was accepted 1.1-1.3 mm along its web, every criterion passed. Refitted from there on both
+    pieces (the segments its silhouette holds most of), it comes to the truth."""
+    from perception import detect as D
+    from sim_drivers import perception_bench as pb
+
+    scene = pb.make_scene(index, "clutter", z_bracket, "structured_light", 2)
+    ids = scene.object_ids.ravel()
+    seg, _ = _segment_holding(scene, z_bracket, 7)
+    shares = sorted((np.count_nonzero(ids[s.pixels] == 7) / np.count_nonzero(ids == 7) for s in seg.segments),
+                    reverse=True)
+    assert shares[1] > 0.4, "precondition: the bracket is in two segments"
+    with monkeypatch.context() as m:
+        m.setattr(D._FrameMatcher, "_with_its_fragments", lambda *args: None)
+        assert bench_outcomes(scene, z_bracket, 2)[2][7] == "accepted_wrong", "precondition: accepted off on one piece"
+    assert_every_part_found_and_nothing_else(*bench_outcomes(scene, z_bracket, 2)[1:])
