@@ -500,17 +500,30 @@ def match(
     return _judged(_with_the_best_s_twins(fits, twinned, scene_of, sigma0), frame, segment_pixels)
 
 
+# a best fit that is a twin gets its own twins fitted; one of those may be the best then, and so on
+BEST_TWIN_ROUNDS = 3
+
+
 def _with_the_best_s_twins(fits, twinned: set[int], scene_of: dict[int, _Scene], sigma0: float):
     """The fits, and the best one's own twins where it is a twin itself (the turn back from one):
     a pose is accepted only against its own twins. A stepped block on time of flight (single
     scene 131) was accepted 180 deg off as the turn back from a poor start's twin (0.967 of the
-    returns explained); its own half turn, the truth, explains them as well."""
-    if not fits:
-        return fits
-    model, best = max(fits, key=lambda mf: mf[1].scores["smear_inlier_ratio"])
-    if id(best) in twinned:
-        return fits
-    return [*fits, *_twins(model, best, scene_of[id(best)], sigma0)]
+    returns explained); its own half turn, the truth, explains them as well. Again while the best
+    is one of the twins just added (BEST_TWIN_ROUNDS at most): in scene 181 the best's twins
+    turned back, 0.970 explained and 180 deg off, became the best, and its own half turn had not
+    been fitted."""
+    for _ in range(BEST_TWIN_ROUNDS):
+        if not fits:
+            return fits
+        model, best = max(fits, key=lambda mf: mf[1].scores["smear_inlier_ratio"])
+        if id(best) in twinned:
+            return fits
+        scene = scene_of[id(best)]
+        twins = _twins(model, best, scene, sigma0)
+        twinned.add(id(best))
+        scene_of.update({id(g): scene for _, g in twins})
+        fits = [*fits, *twins]
+    return fits
 
 
 def known_pose(

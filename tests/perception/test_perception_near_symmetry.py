@@ -397,21 +397,27 @@ def test_an_untuned_thin_bracket_in_time_of_flight_clutter_is_never_accepted_off
     assert outcomes.count("success") >= 3, outcomes
 
 
-def test_a_pose_found_as_a_twin_is_judged_against_its_own_twins(stepped, monkeypatch):
-    """Time of flight, seed 0, single scene 131: through the smear, three poor starts (0.32-0.37 of
+@pytest.mark.parametrize("index, rounds", [(131, None), (181, 1)])
+def test_a_pose_found_as_a_twin_is_judged_against_its_own_twins(stepped, monkeypatch, index, rounds):
+    """Time of flight, seed 0. Single scene 131: through the smear, three poor starts (0.32-0.37 of
     the returns explained) and the turn back from one's half turn, 180 deg off, at 0.967. That
-    pose's own half turn, the truth, explains the returns as well: it is ambiguous, not accepted."""
+    pose's own half turn, the truth, explains the returns as well: it is ambiguous, not accepted.
+    (Its precondition, accepted half turned without the rule, no longer shows with the numerical
+    libraries installed now: the scene stays as a check, without it.) Scene 181: the best's twins
+    are fitted, and the turn back of one of them (0.970 explained, 180 deg off) is the best then;
+    its own twins are fitted too (the precondition: the best's twins fitted once, as before)."""
     from perception import smear
     from sim_drivers import perception_bench as pb
 
     def outcome():
-        scene = pb.make_scene(131, "single", stepped, "tof", 0)
+        scene = pb.make_scene(index, "single", stepped, "tof", 0)
         result, _, by_object = bench_outcomes(scene, stepped)
         return [*by_object.values()][0], result
 
-    with monkeypatch.context() as m:
-        m.setattr(smear, "_with_the_best_s_twins", lambda fits, *args: fits)
-        assert outcome()[0] == "accepted_wrong", "precondition: accepted half turned"
+    if rounds is not None:
+        with monkeypatch.context() as m:
+            m.setattr(smear, "BEST_TWIN_ROUNDS", rounds)
+            assert outcome()[0] == "accepted_wrong", "precondition: accepted half turned"
     found, result = outcome()
     assert found in ("success", "rejected"), found
     if found == "rejected":
