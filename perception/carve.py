@@ -31,6 +31,7 @@ YAW_STEP_DEG = 5.0
 # (cells explained - holes covered) / footprint cells; a blank one cell (2 mm) off scores ~0.8
 MIN_SCORE = 0.85
 MAX_PARTS = 8  # carvings per cluster
+FFT_WORKERS = 1  # one thread per FFT, as perception.sweep's (the second process has the other core)
 
 
 @dataclass(frozen=True)
@@ -97,7 +98,7 @@ class _Placement:
 
 def _kernel_spectra(kernels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """The kernels' rfft2 at the raster's shape (padding them with zeros)."""
-    return fft.rfft2(kernels, s=shape, axes=(1, 2), workers=2)
+    return fft.rfft2(kernels, s=shape, axes=(1, 2), workers=FFT_WORKERS)
 
 
 def _explained(occupied_spectrum: np.ndarray, shape: tuple[int, int], kernel_spectra: np.ndarray) -> np.ndarray:
@@ -108,7 +109,7 @@ def _explained(occupied_spectrum: np.ndarray, shape: tuple[int, int], kernel_spe
     inside the raster (the only ones read), no index wraps. Solid and holes in one signed kernel,
     as the correlation is linear; the counts are whole, so rounding removes the FFT's noise.
     """
-    corr = fft.irfft2(occupied_spectrum[None] * np.conj(kernel_spectra), s=shape, axes=(1, 2), workers=2)
+    corr = fft.irfft2(occupied_spectrum[None] * np.conj(kernel_spectra), s=shape, axes=(1, 2), workers=FFT_WORKERS)
     return np.rint(corr)
 
 

@@ -56,6 +56,10 @@ PLACEMENTS = 4  # distinct placements returned, best first
 STANDS_OUT = 1.4  # the third-best misfit over the best's, below which only the best is fitted
 SAME_MM, SAME_DEG = 4.0, 12.0  # placements this close are one (neighbouring turns of one peak)
 SOURCE = "sweep"
+# One thread per FFT: the frame's second process (perception.ahead) keeps the other core busy. On
+# time-of-flight clutter (seeds 0-2, 50 frames each, paired runs) one thread gave the same
+# detections, about 1 % less wall time, and a lower median time a part in 6 of 7 pairs (by 1-7 %).
+FFT_WORKERS = 1
 
 
 @dataclass(frozen=True)
@@ -186,14 +190,14 @@ def height_misfit(heights: np.ndarray, footprints: np.ndarray, observed: np.ndar
     # corners t from -half (centre on the first pixel) to g - half - 1 (on the last): the
     # negative ones wrap to the array's end, which must be padding
     shape = (scipy.fft.next_fast_len(gh + half + 1), scipy.fft.next_fast_len(gw + half + 1, real=True))
-    f_o = scipy.fft.rfft2(observed.astype(np.float32), s=shape, workers=-1)
-    f_o2 = scipy.fft.rfft2((observed**2).astype(np.float32), s=shape, workers=-1)
-    f_seg = scipy.fft.rfft2(segment.astype(np.float32), s=shape, workers=-1)
-    f_h = scipy.fft.rfft2(weighted.astype(np.float32), s=shape, workers=-1)
-    f_w = np.conj(scipy.fft.rfft2(footprints.astype(np.float32), s=shape, workers=-1))
+    f_o = scipy.fft.rfft2(observed.astype(np.float32), s=shape, workers=FFT_WORKERS)
+    f_o2 = scipy.fft.rfft2((observed**2).astype(np.float32), s=shape, workers=FFT_WORKERS)
+    f_seg = scipy.fft.rfft2(segment.astype(np.float32), s=shape, workers=FFT_WORKERS)
+    f_h = scipy.fft.rfft2(weighted.astype(np.float32), s=shape, workers=FFT_WORKERS)
+    f_w = np.conj(scipy.fft.rfft2(footprints.astype(np.float32), s=shape, workers=FFT_WORKERS))
     # correlation sum_x A(x) B(x + t) = irfft2(conj(F A) F B)
-    ssd = scipy.fft.irfft2(f_w * f_o2 - 2.0 * np.conj(f_h) * f_o, s=shape, workers=-1)
-    on_segment = scipy.fft.irfft2(f_w * f_seg, s=shape, workers=-1)
+    ssd = scipy.fft.irfft2(f_w * f_o2 - 2.0 * np.conj(f_h) * f_o, s=shape, workers=FFT_WORKERS)
+    on_segment = scipy.fft.irfft2(f_w * f_seg, s=shape, workers=FFT_WORKERS)
     rows = np.arange(-half, gh - half) % shape[0]
     cols = np.arange(-half, gw - half) % shape[1]
     area = footprints.sum(axis=(1, 2))[:, None, None]
