@@ -509,9 +509,9 @@ def _with_the_best_s_twins(fits, twinned: set[int], scene_of: dict[int, _Scene],
     a pose is accepted only against its own twins. A stepped block on time of flight (single
     scene 131) was accepted 180 deg off as the turn back from a poor start's twin (0.967 of the
     returns explained); its own half turn, the truth, explains them as well. Again while the best
-    is one of the twins just added (BEST_TWIN_ROUNDS at most): in scene 181 the best's twins
-    turned back, 0.970 explained and 180 deg off, became the best, and its own half turn had not
-    been fitted."""
+    is one of the twins just added (BEST_TWIN_ROUNDS at most): in scene 181 the turn back of the
+    best's twin (0.970 explained, 180 deg off) became the best, and its own half turn had not been
+    fitted."""
     for _ in range(BEST_TWIN_ROUNDS):
         if not fits:
             return fits
