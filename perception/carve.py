@@ -31,7 +31,7 @@ YAW_STEP_DEG = 5.0
 # (cells explained - holes covered) / footprint cells; a blank one cell (2 mm) off scores ~0.8
 MIN_SCORE = 0.85
 MAX_PARTS = 8  # carvings per cluster
-FFT_WORKERS = 1  # one thread per FFT, as perception.sweep's (the second process has the other core)
+FFT_WORKERS = 1  # one thread per FFT, as perception.sweep's (where the second process runs, it has the other core)
 
 
 @dataclass(frozen=True)

@@ -56,9 +56,10 @@ PLACEMENTS = 4  # distinct placements returned, best first
 STANDS_OUT = 1.4  # the third-best misfit over the best's, below which only the best is fitted
 SAME_MM, SAME_DEG = 4.0, 12.0  # placements this close are one (neighbouring turns of one peak)
 SOURCE = "sweep"
-# One thread per FFT: the frame's second process (perception.ahead) keeps the other core busy. On
-# time-of-flight clutter (seeds 0-2, 50 frames each, paired runs) one thread gave the same
-# detections, about 1 % less wall time, and a lower median time a part in 6 of 7 pairs (by 1-7 %).
+# One thread per FFT: where the frame's second process runs (perception.ahead: the bench's default,
+# opt-in in a cell), it keeps the other core busy. On time-of-flight clutter (seeds 0-2, 50 frames
+# each, paired runs, two processes) one thread gave the same detections, about 1 % less wall time,
+# and a lower median time a part in 6 of 7 pairs (by 1-7 %). One process was not measured.
 FFT_WORKERS = 1
 
 
