@@ -66,19 +66,19 @@ def _formal_sigma(H: np.ndarray) -> np.ndarray:
 
 
 def silhouette_edges(
-    model: PartModel, camera_in_part: np.ndarray, check_visibility: bool = True, leave_out_grazing: bool = False
+    model: PartModel, camera_in_part: np.ndarray, check_visibility: bool = True
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Model edge samples that form the silhouette seen from `camera_in_part`, with their image-plane
     normal m (unit, perpendicular to the edge and to the viewing ray), both in the part frame, and
-    their indices into model.edge_points. leave_out_grazing: without the samples beside a face seen
-    at grazing incidence (beside_a_grazing_face)."""
+    their indices into model.edge_points (the ones beside a face seen at grazing incidence too:
+    beside_a_grazing_face tells them)."""
     e = model.edge_points
     if len(e) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
     # (one compiled pass over every sample: the numpy version, at 3.7-4.8k samples a model, took
     # 60 % of the call, called ~6 times a fit)
     cam = np.asarray(camera_in_part, dtype=np.float64)
-    idx = np.flatnonzero(_silhouette_candidates(e, model.edge_face_normals, cam, leave_out_grazing, _cosines()))
+    idx = np.flatnonzero(_silhouette_candidates(e, model.edge_face_normals, cam, False, _cosines()))
     # (the rest compiled too: as numpy its dozen small steps cost as much as the ray cast)
     m, rays, dist = _edge_normals_and_rays(e, model.edge_dirs, idx, cam)
     if check_visibility and len(idx):
@@ -155,7 +155,7 @@ def beside_a_grazing_face(model: PartModel, camera_in_part: np.ndarray, idx: np.
     beside a face at 0.23 (called seen) 0.42 mm short of it, a third to two thirds of their pairs
     outside their interval; lines beside faces at cos below 0.07 within 0.02 mm.
     """
-    # the rule silhouette_edges leaves them out by: of silhouette samples, the ones it drops
+    # of silhouette samples, the ones the grazing rule of _silhouette_candidates drops
     cam = np.asarray(camera_in_part, dtype=np.float64)
     return ~_silhouette_candidates(model.edge_points[idx], model.edge_face_normals[idx], cam, True, _cosines())
 
