@@ -14,7 +14,7 @@ not started it.
 What crosses between the processes: the frame's arguments once and each batch's (pickled by the
 queue's feeder thread, so the matcher does not wait for the worker to read them), and each
 result as bytes in which the part models are named by their index, not copied (the worker
-loaded the same models at start; `PartModel` identity is what the matcher compares). A worker
+was sent the same models as its first job; `PartModel` identity is what the matcher compares). A worker
 that dies or fails a task costs nothing but time: the matcher does that task itself, and once
 the worker is gone, every task.
 """
@@ -165,11 +165,13 @@ def _picklable(runtime: dict) -> dict:
     return out
 
 
-def _serve(models, jobs, results, lock, frame_no, owner) -> None:
-    """The worker: prepare the models, then run the frame's tasks it can take, newest offer
-    first (the matcher works through what it queued last first too), follow-ups last."""
+def _serve(jobs, results, lock, frame_no, owner) -> None:
+    """The worker: take the models (the first job) and prepare them, then run the frame's tasks
+    it can take, newest offer first (the matcher works through what it queued last first too),
+    follow-ups last."""
     from perception.detect import prepare_models  # (the detect module imports this one)
 
+    models = jobs.get()
     prepare_models(models)
     results.put((READY, READY, None))
     frame, frame_args, tasks = None, (), []
@@ -221,10 +223,14 @@ class AheadWorker:
         self._owner = ctx.RawArray("b", SLOTS)
         self._jobs = ctx.Queue()
         self._results = ctx.Queue()
-        shipped = [replace(m, runtime=_picklable(m.runtime)) for m in self._models]
+        # The models go as the first job, not as the process's arguments: start() writes those
+        # to the child's pipe itself, and a child that dies before reading them all (megabytes
+        # of meshes and grids) leaves that write blocked for good. The queue's feeder thread
+        # writes the job instead, and a dead child costs it alone.
         self._proc = ctx.Process(target=_serve, name="cellctl-ahead", daemon=True,
-                                 args=(shipped, self._jobs, self._results, self._lock, self._frame_no, self._owner))
+                                 args=(self._jobs, self._results, self._lock, self._frame_no, self._owner))
         self._proc.start()
+        self._jobs.put([replace(m, runtime=_picklable(m.runtime)) for m in self._models])
         self._offered = False  # a frame's tasks are out, and may be taken
         self._done: dict[int, bytes | None] = {}
         # results the matcher got over the worker's life: of offered tasks, of follow-ups

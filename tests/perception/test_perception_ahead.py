@@ -3,7 +3,9 @@ that fails or dies costs nothing but time."""
 
 from __future__ import annotations
 
+import multiprocessing.spawn
 import os
+import threading
 import time
 
 import numpy as np
@@ -211,3 +213,30 @@ def test_a_dead_worker_leaves_the_frame_to_the_matcher(holder):
                           expected_plane=pb.BELT, ahead=worker)
         assert worker.taken == {"offered": 0, "follow_up": 0}
     assert len(result.detections) == len(scene.parts)
+
+
+def test_a_worker_that_dies_at_start_holds_nothing_up(holder, monkeypatch):
+    """The child exits before it reads anything (as one killed while it starts would). The
+    matcher's side must not wait on it: not in starting it, which had blocked for good on writing
+    the models to the child's pipe, nor in waiting for it to be ready."""
+    spawn_command = multiprocessing.spawn.get_command_line
+
+    def exits_at_once(**kwargs):
+        spawn_command(**kwargs)  # (as multiprocessing would, then a child that reads nothing)
+        return [multiprocessing.spawn.get_executable(), "-c", "import os; os._exit(7)"]
+
+    monkeypatch.setattr(multiprocessing.spawn, "get_command_line", exits_at_once)
+    started: list[ahead.AheadWorker] = []
+    starting = threading.Thread(target=lambda: started.append(ahead.AheadWorker(holder.models)), daemon=True)
+    starting.start()
+    starting.join(timeout=30.0)
+    assert started, "starting a worker whose process died at once did not return"
+    worker = started[0]
+    try:
+        assert not worker.wait_ready(timeout_s=30.0)
+        assert not worker.alive
+        worker.begin_frame((1,))
+        worker.offer(square, [1])
+        assert worker.take(1) is None
+    finally:
+        worker.close()
