@@ -1285,14 +1285,14 @@ class _FrameMatcher:
         union = union[~self.claimed.ravel()[union]]
         if np.isin(union, segment.pixels, assume_unique=True).mean() > 1.0 - FRAGMENTS_MIN_ADDED:
             return None
-        saved = self.labels.copy()
+        saved = self.labels.ravel()[union].copy()
         built = self._build([union], union)
         if built:
             start = coarse.Hypothesis(found.T_base_part, found.quality, found.source)
             refitted, _, refit_ms = self._match_segment(built[0], [(found.model, start)])
             if refitted is not None:
                 return built[0], refitted, refit_ms
-        np.copyto(self.labels, saved)
+        self.labels.ravel()[union] = saved
         return None
 
     def _seen_mostly_elsewhere(self, segment: SceneSegment, found: Candidate) -> bool:
@@ -1445,12 +1445,7 @@ class _FrameMatcher:
             self.derived += 1
             if b is None:
                 continue
-            # the piece, and its foreground (as _foreground_labels labels a cluster's): segment_image's
-            # foreground is not the piece (time of flight: 80 of 81 derived segments reached past
-            # theirs, by 340 pixels on average), and the rest of its own foreground was labelled
-            # its neighbour's, where its own outline could not show
             self.labels.ravel()[piece] = self.next_index + 1
-            self.labels.ravel()[b[0].pixels] = self.next_index + 1
             self.by_label[self.next_index + 1] = b[0]
             self.next_index += 1
             built.append(b[0])
@@ -1474,7 +1469,7 @@ class _FrameMatcher:
                 continue
             self.joined.add(key)
             union = self._unclaimed_union(segment, other)
-            saved = self.labels.copy()
+            saved = self.labels.ravel()[union].copy()
             built = self._build([union], union)
             if not built:
                 continue
@@ -1487,7 +1482,7 @@ class _FrameMatcher:
             if best is not None and (best.verdict.scores["fitness"] >= JOIN_MIN_FITNESS
                                      or self._explains_both(best, segment, other)):
                 return self._accept_rest(built[0], best, ms, union)
-            np.copyto(self.labels, saved)  # not one part: the two stay what they were
+            self.labels.ravel()[union] = saved  # not one part: the two stay what they were
         return None
 
     def _unclaimed_union(self, a: SceneSegment, b: SceneSegment) -> np.ndarray:
@@ -1518,7 +1513,7 @@ class _FrameMatcher:
         min_pixels = self.params.min_cluster_points
         if (~inside).sum() < min_pixels or inside.sum() < min_pixels:
             return None  # the pose covers the segment (carving would change nothing), or misses it
-        saved = self.labels.copy()
+        saved = self.labels.ravel()[segment.pixels].copy()
         # the part inside first; if it is still pulled off, the neighbour outside may be a part
         # whose claim takes its last pixels from the inside piece
         for piece, other in ((inside, ~inside), (~inside, inside)):
@@ -1530,7 +1525,7 @@ class _FrameMatcher:
                 if len(rest) < min_pixels:
                     return []
                 return self._works(self._build([rest], segment.pixels), len(SPLIT_ERODE_PX), carved=True)
-        np.copyto(self.labels, saved)
+        self.labels.ravel()[segment.pixels] = saved
         return None
 
     def _carve_by_smeared(self, segment: SceneSegment, smeared: Candidate, ms: dict) -> list[_Work] | None:
@@ -1557,11 +1552,11 @@ class _FrameMatcher:
             return None  # nothing beyond the part's reach to leave out, or the part misses it
         if _found_already(segment.pixels[inside], self.claimed):
             return None  # the fit lies on a part already found: the piece is a fragment of it
-        saved = self.labels.copy()
+        saved = self.labels.ravel()[segment.pixels].copy()
         built = self._build([segment.pixels[inside]], segment.pixels)
         found = self._match_smeared(built[0], [smeared]) if built else None
         if found is None or not found.verdict.accepted or not _explains_its_piece(found):
-            np.copyto(self.labels, saved)
+            self.labels.ravel()[segment.pixels] = saved
             return None
         self._accept(built[0], found, ms)
         rest = segment.pixels[~inside & ~self.claimed.ravel()[segment.pixels]]

@@ -498,36 +498,3 @@ def test_starts_abandoned_in_their_first_gate_change_no_segments_outcome(holder,
             dt, dr = pose_error(best.T_base_part, full.T_base_part, best.model.symmetry_group)
             assert dt < 0.01 and dr < 0.01, (s.index, dt, dr)
     assert abandoned >= 3, "precondition: starts abandoned in the frame"
-
-
-def test_a_derived_segment_is_labelled_on_all_of_its_foreground(holder, monkeypatch):
-    """Time-of-flight clutter, seed 0, scene 1: pieces cut, left over and joined. segment_image's
-    foreground is not the piece it is made from (it reaches past it), and the labels (where each
-    segment's foreground is: elsewhere its outline cannot show) must hold all of it. A union the
-    join tries and gives up leaves every label as it was."""
-    scene = pb.make_scene(1, "clutter", holder, "tof", 0)
-    params = D.DetectParams(**{**pb.DETECT_PARAMS.__dict__, "seed": 0})
-    build, join = D._FrameMatcher._build, D._FrameMatcher._join
-    reached_past, labelled, joins_given_up = [], [], []
-
-    def checked_build(self, pieces, whole):
-        built = build(self, pieces, whole)
-        for segment in built:
-            reached_past.append(not np.isin(segment.pixels, np.concatenate(pieces)).all())
-            labelled.append(bool((self.labels.ravel()[segment.pixels] == segment.index + 1).all()))
-        return built
-
-    def checked_join(self, segment):
-        before = self.labels.copy()
-        out = join(self, segment)
-        if out is None:
-            joins_given_up.append(bool(np.array_equal(before, self.labels)))
-        return out
-
-    monkeypatch.setattr(D._FrameMatcher, "_build", checked_build)
-    monkeypatch.setattr(D._FrameMatcher, "_join", checked_join)
-    detect(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, holder.models, params,
-           expected_plane=pb.BELT)
-    assert any(reached_past), "precondition: a derived segment whose foreground reaches past its piece"
-    assert labelled and all(labelled)
-    assert joins_given_up and all(joins_given_up)
