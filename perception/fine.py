@@ -437,10 +437,12 @@ def refine(
             if len(e_gate):
                 if np.linalg.norm(cam - silhouette_from) > SILHOUETTE_REUSE_MM:
                     e, m, sil_idx = silhouette_edges(model, cam)
-                    # a sharp outline beside a grazing face is left out (beside_a_grazing_face)
-                    left_out = beside_a_grazing_face(model, cam, sil_idx) if sharp else np.zeros(len(e), dtype=bool)
-                    left_out_grid = neighbours.radius_grid(e[left_out], max(gates_mm)) if left_out.any() else None
-                    e, m, sil_idx = e[~left_out], m[~left_out], sil_idx[~left_out]
+                    left_out_grid = None
+                    if sharp:  # a sharp outline beside a grazing face is left out (beside_a_grazing_face)
+                        left_out = beside_a_grazing_face(model, cam, sil_idx)
+                        if left_out.any():
+                            left_out_grid = neighbours.radius_grid(e[left_out], max(gates_mm))
+                            e, m, sil_idx = e[~left_out], m[~left_out], sil_idx[~left_out]
                     silhouette_from = cam
                     # cells as wide as the widest gate serve every gate of the schedule
                     sil_grid = neighbours.radius_grid(e, max(gates_mm)) if len(e) else None

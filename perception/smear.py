@@ -512,9 +512,9 @@ def _with_the_best_s_twins(fits, twinned: set[int], scene_of: dict[int, _Scene],
     is one of the twins just added (BEST_TWIN_ROUNDS at most): in scene 181 the turn back of the
     best's twin (0.970 explained, 180 deg off) became the best, and its own half turn had not been
     fitted."""
+    if not fits:
+        return fits
     for _ in range(BEST_TWIN_ROUNDS):
-        if not fits:
-            return fits
         model, best = max(fits, key=lambda mf: mf[1].scores["smear_inlier_ratio"])
         if id(best) in twinned:
             return fits
