@@ -172,25 +172,32 @@ RECENTRE_REACH_MM = 14.0
 RECENTRED = "recentred"
 
 
-def _f1_shifted(P, M, scene, template, theta, cP, cM, gate_z, shifts):
-    """(K,) F1 of the placement at yaw theta moved by each of shifts ((K, 2), plane xy)."""
-    thetas = np.full(len(shifts), theta)
-    back = _rot_z(np.array([-theta]))[0][:2, :2]
+def _f1_placed(P, M, scene, template, thetas, shifts, cP, cM, gate_z):
+    """(K,) F1 of the placements at yaw thetas[k] moved by shifts[k] ((K, 2), plane xy)."""
+    c, s = np.cos(thetas), np.sin(thetas)
     # the segment turned onto the template: p -> R(-theta) (p - cP - d) + cM
-    a = template.hit_share(P, -thetas, cP, cM - shifts @ back.T, gate_z)
+    back = np.stack([c * shifts[:, 0] + s * shifts[:, 1], -s * shifts[:, 0] + c * shifts[:, 1]], axis=1)
+    a = template.hit_share(P, -thetas, cP, cM - back, gate_z)
     return _harmonic_mean(a, scene.hit_share(M, thetas, cM, cP + shifts, gate_z))
 
 
-def _recentred(P, M, scene, template, theta, cP, cM, gate_z, yaw_offsets, cell):
-    """(F1, yaw, xy shift) of a placement moved to its best F1 within RECENTRE_REACH_MM, on a grid
-    of two cells, then of one cell around its best, turned again after each.
+def _f1_shifted(P, M, scene, template, theta, cP, cM, gate_z, shifts):
+    """(K,) F1 of the placement at yaw theta moved by each of shifts ((K, 2), plane xy)."""
+    return _f1_placed(P, M, scene, template, np.full(len(shifts), theta), shifts, cP, cM, gate_z)
+
+
+def _recentred(P, M, scene, template, theta, cP, cM, gate_z, yaw_offsets, cell, shift=None,
+               reach=RECENTRE_REACH_MM):
+    """(F1, yaw, xy shift) of a placement moved to its best F1 within `reach` of `shift` (none:
+    the centred placement), on a grid of two cells, then of one cell around its best, turned
+    again after each.
 
     Centroids align only when the segment holds all of its part: of a bracket whose end went to
     its neighbour's segment, the centroid was 7 mm from the part's, and refinement from there
     stopped 6 mm off."""
-    shift = np.zeros(2)
-    for step, reach in ((2 * cell, RECENTRE_REACH_MM), (cell, 2 * cell)):
-        g = np.arange(-reach, reach + 1e-9, step)
+    shift = np.zeros(2) if shift is None else np.asarray(shift, dtype=np.float64)
+    for step, within in ((2 * cell, reach), (cell, 2 * cell)):
+        g = np.arange(-within, within + 1e-9, step)
         shifts = shift + np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1).reshape(-1, 2)
         shift = shifts[int(np.argmax(_f1_shifted(P, M, scene, template, theta, cP, cM, gate_z, shifts)))]
         local = theta + yaw_offsets
@@ -198,6 +205,32 @@ def _recentred(P, M, scene, template, theta, cP, cM, gate_z, yaw_offsets, cell):
         best = int(np.argmax(f_local))
         theta = float(local[best])
     return float(f_local[best]), theta, shift
+
+
+# The recentring's yaw grid is also scored moved off the centroid, on a grid this coarse within
+# RECENTRE_REACH_MM: of a Z bracket standing on its end, 40 % of it in a neighbour's segment
+# (structured-light clutter, seed 2), the true placement lay 6-10 mm off the centroid and scored
+# F1 0.74-0.84 there, 0.21-0.35 centred at its yaw, which so was no peak of the centred grid; no
+# peak recentred came within 3 mm and 5 deg of it (in one scene all were 180 deg off), and the
+# segment was rejected. The peaks found so are tried only where the centred ones fail
+# (perception.detect, OFF_CENTROID_MIN_F1).
+SHIFT_GRID_MM = 5.0
+
+
+def _shift_grid() -> np.ndarray:
+    g = np.arange(-math.floor(RECENTRE_REACH_MM / SHIFT_GRID_MM), math.floor(RECENTRE_REACH_MM / SHIFT_GRID_MM) + 1)
+    shifts = SHIFT_GRID_MM * np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1).reshape(-1, 2)
+    return shifts[np.linalg.norm(shifts, axis=1) <= RECENTRE_REACH_MM]
+
+
+def _shifted_peaks(P, M, scene, template, thetas, cP, cM, gate_z) -> list[tuple[float, float, np.ndarray]]:
+    """(F1, yaw, shift) at each peak over yaw of the best F1 over the shift grid."""
+    shifts = _shift_grid()
+    f1 = _f1_placed(P, M, scene, template, np.repeat(thetas, len(shifts)), np.tile(shifts, (len(thetas), 1)),
+                    cP, cM, gate_z).reshape(len(thetas), len(shifts))
+    at, best = f1.argmax(axis=1), f1.max(axis=1)
+    peaks = np.flatnonzero((best >= np.roll(best, 1)) & (best > np.roll(best, -1)))
+    return [(float(best[k]), float(thetas[k]), shifts[at[k]]) for k in peaks]
 
 
 YAW_GRID_POINTS = 400  # points per side scored on the full yaw grid
@@ -231,6 +264,7 @@ def yaw_hypotheses(
     count: int = 4,
     gate_mm: float = 4.5,
     recentre: bool = False,
+    off_centroid: bool = False,
 ) -> list[Hypothesis]:
     """Best (stable pose, yaw, xy) placements of the model on the plane under the segment.
 
@@ -241,6 +275,8 @@ def yaw_hypotheses(
     recentre: each placement is then moved in xy to its best F1 (within RECENTRE_REACH_MM) and
     turned again there (_recentred), for a segment that holds only part of its part; those it
     moved or turned have the source RECENTRED, the others are the centred ones.
+    off_centroid (with recentre): the peaks are those of the yaw grid scored moved over a grid of
+    shifts within the reach too (_shifted_peaks), each recentred from its shift.
     """
     if len(points_base) < 10:
         return []
@@ -252,7 +288,7 @@ def yaw_hypotheses(
     P = P_all[one_per_voxel(P_all, model.spec.coarse_voxel_mm)]
     thetas = np.radians(np.arange(0.0, 360.0, step_deg))
     fine_offsets = np.radians(np.linspace(-step_deg / 2, step_deg / 2, 11))
-    peaks_all: list[tuple[float, float, int]] = []
+    peaks_all: list[tuple[float, float, int, np.ndarray]] = []
     rasters = _templates(model, cell)
     P_sparse = _sparse(P)
     for s, entry in enumerate(rasters):
@@ -260,23 +296,28 @@ def yaw_hypotheses(
             continue
         template, M, cM = entry
         # the full yaw grid on a sparse subset finds the peaks; the local grid below uses all
+        if recentre and off_centroid:
+            peaks_all += [(f, th, s, d) for f, th, d in
+                          _shifted_peaks(P_sparse, _sparse(M), scene, template, thetas, cP, cM, gate_mm)]
+            continue
         f1 = _f1(P_sparse, _sparse(M), scene, template, thetas, cP, cM, gate_mm)
         # circular local maxima: one hypothesis per peak, not a plateau of neighbours
         peaks = np.flatnonzero((f1 >= np.roll(f1, 1)) & (f1 > np.roll(f1, -1)))
-        peaks_all += [(float(f1[k]), float(thetas[k]), s) for k in peaks]
+        peaks_all += [(float(f1[k]), float(thetas[k]), s, np.zeros(2)) for k in peaks]
     peaks_all.sort(key=lambda x: -x[0])
-    found: list[tuple[float, float, int, np.ndarray]] = []
-    for _, theta0, s in peaks_all[:count]:
+    found: list[tuple[float, float, int, np.ndarray, str]] = []
+    for _, theta0, s, shift0 in peaks_all[:count]:
         template, M, cM = rasters[s]
         local = theta0 + fine_offsets
-        f_local = _f1(P, M, scene, template, local, cP, cM, gate_mm)
+        f_local = _f1(P, M, scene, template, local, cP + shift0, cM, gate_mm)
         best = int(np.argmax(f_local))
         score, theta, shift = float(f_local[best]), float(local[best]), np.zeros(2)
         source = "yaw"
         if recentre:
-            centred_theta = theta
-            score, theta, shift = _recentred(P, M, scene, template, theta, cP, cM, gate_mm, fine_offsets, cell)
-            if shift.any() or theta != centred_theta:
+            centred = not shift0.any()
+            score, theta, shift = _recentred(P, M, scene, template, theta, cP, cM, gate_mm, fine_offsets, cell,
+                                             shift0, RECENTRE_REACH_MM if centred else SHIFT_GRID_MM)
+            if shift.any() or not centred or theta != float(local[best]):
                 source = RECENTRED
         found.append((score, theta, s, shift, source))
     found.sort(key=lambda x: -x[0])

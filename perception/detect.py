@@ -77,6 +77,15 @@ UNEXPLAINED = "no model's top view explains the footprint"  # how that rejection
 # light seed 2, 25 segments whose best recentred F1 was below 0.45 took 82 % of the recentring's
 # time, and none was accepted.
 RECENTRED_MIN_F1 = 0.45
+# ... and, scored moved off the centroid too (a search of a few hundred placements more), only
+# those this good: a segment holding half of its part scores 0.67. There a distractor's segment
+# reached 0.53, and a 321-pixel quarter of a Z bracket standing on its end 0.55, refined 2.9 mm off
+# and accepted (stereo clutter, seed 1, scene 34); the standing brackets found so scored 0.70-0.86.
+# That search runs only where the centred peaks' recentred placements reached RECENTRED_MIN_F1: it
+# raised a segment's best F1 by at most 0.21 (0.41 to 0.62; Z brackets in structured-light clutter,
+# seed 2), and it cost time-of-flight clutter ~50 ms a frame where it ran on every segment there
+# (seed 2, where it found nothing; the first pass's best F1 was 0.24 at the median).
+OFF_CENTROID_MIN_F1 = 0.65
 FLYING_PIXEL_TOL = 2.0  # a return's neighbours agree with it within this many belt-removal distances
 NOISY_SENSOR_MM, NOISY_SMOOTH_PX = 1.0, 5  # depth noise above which segments are classified smoothed
 # Below this depth noise the outline is sharper than a pixel (EdgeObservations.sharp): structured
@@ -1336,17 +1345,25 @@ class _FrameMatcher:
     def _match_recentred(self, segment: SceneSegment) -> Candidate | None:
         """The part found from the yaw search's placements moved to their best xy (coarse's
         recentre), or None: a segment that holds only part of its part puts the centroids apart.
-        A placement the recentring leaves where it was has been refined already."""
+        A placement the recentring leaves where it was has been refined already. If none of them
+        verifies, from the peaks of the yaw grid scored moved off the centroid too (coarse's
+        off_centroid) that are new and explain the footprint well (OFF_CENTROID_MIN_F1). Tried
+        first, they lost an L bracket in stereo clutter that the centred peaks had found."""
+        placed = self._recentred_placements(segment, off_centroid=False)
+        starts = _new_starts(placed, RECENTRED_MIN_F1, [])
+        best = self._match_segment(segment, starts)[0] if starts else None
+        if best is not None or max((h.score for _, h in placed), default=0.0) < RECENTRED_MIN_F1:
+            return best  # (below it, see OFF_CENTROID_MIN_F1)
+        more = _new_starts(self._recentred_placements(segment, off_centroid=True), OFF_CENTROID_MIN_F1, starts)
+        return self._match_segment(segment, more)[0] if more else None
+
+    def _recentred_placements(self, segment: SceneSegment, off_centroid: bool) -> list[tuple[PartModel, coarse.Hypothesis]]:
         t = time.perf_counter()
-        starts = [(m, h) for m in self.models
+        placed = [(m, h) for m in self.models
                   for h in coarse.yaw_hypotheses(segment.points, m, self.seg.plane, self.params.yaw_step_deg,
-                                                 self.params.yaw_hypotheses, recentre=True)
-                  if h.source == coarse.RECENTRED and h.score >= RECENTRED_MIN_F1]
+                                                 self.params.yaw_hypotheses, recentre=True, off_centroid=off_centroid)]
         self.timings["coarse"] += (time.perf_counter() - t) * 1e3
-        if not starts:
-            return None
-        best, _, _ = self._match_segment(segment, sorted(starts, key=lambda mh: -mh[1].score))
-        return best
+        return placed
 
     def _match_smeared(self, segment: SceneSegment, cands: list[Candidate]) -> Candidate | None:
         """On a sensor that smears tall steps, a segment rejected by the normal path is fitted and
@@ -1569,6 +1586,15 @@ class _FrameMatcher:
         them lies outside it has not joined anything."""
         mask = _silhouette_mask(best.verdict.rendering, self.claimed.shape, self.reach_px)
         return all(_share_claimed(s.pixels, mask) >= JOIN_MIN_SHARE for s in (a, b))
+
+
+def _new_starts(placed, min_f1: float, tried) -> list[tuple[PartModel, coarse.Hypothesis]]:
+    """The recentred placements scoring min_f1 or more and not the same pose as one tried, best
+    first."""
+    starts = [(m, h) for m, h in placed if h.source == coarse.RECENTRED and h.score >= min_f1
+              and not any(m is m2 and coarse.same_pose(h.T_base_part, h2.T_base_part, m.symmetry_group,
+                                                       SAME_POSE_MM, SAME_POSE_DEG) for m2, h2 in tried)]
+    return sorted(starts, key=lambda mh: -mh[1].score)
 
 
 MATCH_STAGES = ("features", "coarse", "fine", "verify", "disambiguate", "claim", "smear", "sweep", "polish")

@@ -174,11 +174,12 @@ def test_two_parts_no_cut_separates_are_carved_apart_by_the_near_miss_silhouette
     assert outcomes[neighbour] == "success", outcomes
 
 
-def _found_where_the_normal_path_missed(holder, scene, seed, left_out):
-    """Object ids missed with `left_out` ((owner, attribute, stand-in)) patched into
-    perception.detect, and the outcomes and score without it."""
+def _found_where_the_normal_path_missed(holder, scene, seed, *left_out):
+    """Object ids missed with each of `left_out` ((owner, attribute, stand-in)) patched into
+    perception.detect, and the outcomes and score without them."""
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(*left_out)
+        for patch in left_out:
+            mp.setattr(*patch)
         _, _, before = bench_outcomes(scene, holder, seed)
     missed = {k for k, o in before.items() if o != "success"}
     _, scored, outcomes = bench_outcomes(scene, holder, seed)
@@ -202,14 +203,85 @@ def test_a_part_seen_in_part_is_found_from_placements_moved_onto_it(holder, seed
     assert all(errors[k]["t_err_mm"] < 0.05 and errors[k]["r_err_deg"] < 0.05 for k in missed), errors
 
 
+@pytest.fixture(scope="module")
+def z_bracket(model_cache):
+    """The untuned Z bracket, benched from its bare mesh."""
+    from perception_scenes import MESHES
+
+    return pb._Models([pb.spec_from_mesh(MESHES / "z_bracket_47x40x25.stl")], model_cache)
+
+
+def _standing_sliver(scene, z_bracket):
+    """The segment holding most of a Z bracket that stands on its end, and that bracket's truth."""
+    standing = [t for t in scene.parts if abs(t.T_base_object[2, 2]) < 0.01]  # its z axis level
+    ids = scene.object_ids.ravel()
+    segments = segment_scene(scene.points_camera, scene.depth, pb.CAMERA, pb.T_BASE_CAMERA, pb.DETECT_PARAMS,
+                             pb.BELT, OVERSIZE_RATIO * z_bracket.models[0].diameter, z_bracket.models).segments
+    for t in standing:
+        seen = int((ids == t.object_id).sum())
+        holding = max(segments, key=lambda s: int((ids[s.pixels] == t.object_id).sum()))
+        share = (ids[holding.pixels] == t.object_id).sum() / seen
+        if 0.5 < share < 0.7 and np.mean(ids[holding.pixels] == t.object_id) > 0.9:
+            return holding, t
+    return None, None
+
+
+@pytest.mark.parametrize("index", [5, 24, 41])
+def test_a_part_standing_on_its_end_seen_in_part_is_placed_on_it_off_its_centroid(z_bracket, monkeypatch, index):
+    """Structured-light clutter, seed 2: a Z bracket standing on its end, 30-40 % of its pixels in
+    a neighbour's segment. At its true yaw the placement centred on the segment's centroid scores
+    F1 0.21-0.35, so that yaw is no peak of the centred yaw grid, and every peak, moved to its best
+    overlap, lay farther than 3 mm and 5 deg from it (in scene 5 all were 180 deg off), and the
+    bracket was rejected (the precondition: without the placements scored off the centroid).
+    Scored moved off the centroid too, the grid has a peak there, which the recentring takes within
+    3 mm and 5 deg, and every part is found."""
+    scene = pb.make_scene(index, "clutter", z_bracket, "structured_light", 2)
+    sliver, truth = _standing_sliver(scene, z_bracket)
+    assert sliver is not None, "precondition: a standing bracket 50-70 % in one segment of its own"
+    model = z_bracket.models[0]
+
+    def placed_on_it(hypotheses) -> bool:
+        errors = [pose_error(h.T_base_part, truth.T_base_object, model.symmetry_group) for h in hypotheses]
+        return any(t < 3.0 and r < 5.0 for t, r in errors)
+
+    def recentred(off_centroid: bool):
+        return D.coarse.yaw_hypotheses(sliver.points, model, pb.BELT, pb.DETECT_PARAMS.yaw_step_deg,
+                                       pb.DETECT_PARAMS.yaw_hypotheses, recentre=True, off_centroid=off_centroid)
+
+    assert not placed_on_it(recentred(False)), "precondition: no centred peak's placement near the truth"
+    with monkeypatch.context() as m:
+        m.setattr(D, "OFF_CENTROID_MIN_F1", 2.0)  # no placement scored off the centroid is refined
+        _, _, before = bench_outcomes(scene, z_bracket, 2)
+        assert before[truth.object_id] == "rejected", before
+    assert placed_on_it(recentred(True))
+    _, scored, outcomes = bench_outcomes(scene, z_bracket, 2)
+    assert_every_part_found_and_nothing_else(scored, outcomes)
+
+
+def test_a_quarter_of_a_part_is_not_placed_off_its_centroid(z_bracket, monkeypatch):
+    """Stereo clutter, seed 1, scene 34: a Z bracket standing on its end, a quarter of it (321
+    pixels) in a segment of its own once its neighbour is found. Placed off the centroid at F1 0.55
+    it refined 2.9 mm off and was accepted (the precondition: off-centroid placements refined from
+    RECENTRED_MIN_F1, as the centred ones are). Refined only from OFF_CENTROID_MIN_F1, every part
+    is found right."""
+    scene = pb.make_scene(34, "clutter", z_bracket, "stereo", 1)
+    with monkeypatch.context() as m:
+        m.setattr(D, "OFF_CENTROID_MIN_F1", D.RECENTRED_MIN_F1)
+        _, _, before = bench_outcomes(scene, z_bracket, 1)
+    assert "accepted_wrong" in before.values(), "precondition: a bracket accepted off"
+    _, scored, outcomes = bench_outcomes(scene, z_bracket, 1)
+    assert_every_part_found_and_nothing_else(scored, outcomes)
+
+
 def test_a_segment_a_part_found_since_claims_a_piece_of_is_matched_without_it(holder):
     """Structured-light clutter, seed 1, scene 29: two touching brackets are cut apart, and the
     smaller piece keeps 1173 pixels of the larger one's end. The larger is found in its own piece;
-    the smaller piece, still holding that end, is rejected (the precondition: without the trim).
-    Matched again without the pixels the found part claims, the second bracket is found."""
+    the smaller piece, still holding that end, is rejected (the precondition: without the trim,
+    and without the placements scored off the centroid, which find it there too). Matched again
+    without the pixels the found part claims, the second bracket is found."""
     scene = pb.make_scene(29, "clutter", holder, "structured_light", 1)
     missed, outcomes, _ = _found_where_the_normal_path_missed(
-        holder, scene, 1, (D._FrameMatcher, "_trimmed", lambda self, work: None))
+        holder, scene, 1, (D._FrameMatcher, "_trimmed", lambda self, work: None), (D, "OFF_CENTROID_MIN_F1", 2.0))
     assert missed, "precondition: a part lost without the trim"
     assert all(outcomes[k] == "success" for k in missed), outcomes
 
