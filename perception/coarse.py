@@ -174,9 +174,8 @@ RECENTRED = "recentred"
 
 def _f1_placed(P, M, scene, template, thetas, shifts, cP, cM, gate_z):
     """(K,) F1 of the placements at yaw thetas[k] moved by shifts[k] ((K, 2), plane xy)."""
-    c, s = np.cos(thetas), np.sin(thetas)
     # the segment turned onto the template: p -> R(-theta) (p - cP - d) + cM
-    back = np.stack([c * shifts[:, 0] + s * shifts[:, 1], -s * shifts[:, 0] + c * shifts[:, 1]], axis=1)
+    back = np.einsum("kij,kj->ki", _rot_z(-thetas)[:, :2, :2], shifts)
     a = template.hit_share(P, -thetas, cP, cM - back, gate_z)
     return _harmonic_mean(a, scene.hit_share(M, thetas, cM, cP + shifts, gate_z))
 

@@ -32,3 +32,10 @@ def holder(model_cache):
     """The demo recipes, as `cell bench perception` loads them."""
     specs = [model_spec(load_recipe(p)) for p in sorted((REPO / "configs" / "parts").glob("*.yaml"))]
     return pb._Models(specs, model_cache)
+
+
+@pytest.fixture(scope="module")
+def z_bracket(model_cache):
+    """The untuned Z bracket, benched from its bare mesh (`cell bench perception --mesh`)."""
+    return pb._Models([pb.spec_from_mesh(REPO / "configs" / "parts" / "meshes" / "z_bracket_47x40x25.stl")],
+                      model_cache)

@@ -203,14 +203,6 @@ def test_a_part_seen_in_part_is_found_from_placements_moved_onto_it(holder, seed
     assert all(errors[k]["t_err_mm"] < 0.05 and errors[k]["r_err_deg"] < 0.05 for k in missed), errors
 
 
-@pytest.fixture(scope="module")
-def z_bracket(model_cache):
-    """The untuned Z bracket, benched from its bare mesh."""
-    from perception_scenes import MESHES
-
-    return pb._Models([pb.spec_from_mesh(MESHES / "z_bracket_47x40x25.stl")], model_cache)
-
-
 def _standing_sliver(scene, z_bracket):
     """The segment holding most of a Z bracket that stands on its end, and that bracket's truth."""
     standing = [t for t in scene.parts if abs(t.T_base_object[2, 2]) < 0.01]  # its z axis level

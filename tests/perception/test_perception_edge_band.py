@@ -7,21 +7,12 @@ the true pose failed. The band the frames before measured (detect.EdgeBandMemory
 from __future__ import annotations
 
 import pytest
-from perception_scenes import REPO
 
 from perception.detect import OVERSIZE_RATIO, EdgeBandMemory, segment_scene
 
-Z_BRACKET = REPO / "configs" / "parts" / "meshes" / "z_bracket_47x40x25.stl"
 # time-of-flight single scenes (seed 0) of the bracket on its hull face, too plain to measure
 PLAIN = (2, 8)
 MEASURED = 3  # ... and one whose tall steps measure the band
-
-
-@pytest.fixture(scope="module")
-def z_bracket(model_cache):
-    from sim_drivers import perception_bench as pb
-
-    return pb._Models([pb.spec_from_mesh(Z_BRACKET)], model_cache)
 
 
 def test_the_memory_is_the_median_of_the_last_bands_measured():

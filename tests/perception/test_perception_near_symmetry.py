@@ -320,16 +320,6 @@ def test_in_clutter_the_half_turn_seen_alike_is_never_accepted(stepped, monkeypa
     assert "accepted_wrong" not in found and "success" in found, found
 
 
-Z_BRACKET = PARTS / "meshes" / "z_bracket_47x40x25.stl"
-
-
-@pytest.fixture(scope="module")
-def z_bracket(model_cache):
-    from sim_drivers import perception_bench as pb
-
-    return pb._Models([pb.spec_from_mesh(Z_BRACKET)], model_cache)
-
-
 def _standing_on_its_foot(z_bracket):
     """The Z bracket on the belt on its 30 mm foot, its 20 mm top flange 22-25 mm up."""
     z = z_bracket.models[0]

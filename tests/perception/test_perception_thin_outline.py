@@ -12,22 +12,14 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from perception_scenes import REPO, assert_every_part_found_and_nothing_else, bench_outcomes
+from perception_scenes import assert_every_part_found_and_nothing_else, bench_outcomes
 
 from perception import verify
 from perception.types import Camera, Plane
 from perception.verify import MIN_VISIBLE_PIXELS, Rendering, compare_depth
 
-Z_BRACKET = REPO / "configs" / "parts" / "meshes" / "z_bracket_47x40x25.stl"
 # single stereo scenes with the bracket on one of its sides (its two stable faces at 0.104 each)
 ON_ITS_SIDE = {0: (36, 43, 58), 1: (20, 36, 38), 2: (4, 5, 19)}
-
-
-@pytest.fixture(scope="module")
-def z_bracket(model_cache):
-    from sim_drivers import perception_bench as pb
-
-    return pb._Models([pb.spec_from_mesh(Z_BRACKET)], model_cache)
 
 
 def _strip_rendering(width_px: int = 5, length_px: int = 60, depth_mm: float = 500.0) -> Rendering:
