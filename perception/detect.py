@@ -121,6 +121,9 @@ class SceneSegment:
     pixels: np.ndarray  # flat pixel indices of the foreground
     edges: EdgeObservations
     cluster_points: int  # voxels in the cluster
+    # 1-sigma of a `surface` point per mm of depth noise: sqrt(mean(1 / pixels in its block)). A
+    # full block of b x b pixels gives 1 / b; the blocks a 3 mm wall's top edge cuts hold 1-6.
+    surface_noise_gain: float = 1.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -382,8 +385,9 @@ def build_segment(
         return None
     # all of them: the outline coverage needs them one pixel apart
     edges = replace(seg_img.edges, sharp=noise_mm < SHARP_OUTLINE_NOISE_MM)
-    surface = _block_average(depth, camera, T_base_camera, seg_img.core, SURFACE_VOXEL_MM)
-    return SceneSegment(index, points, surface, seg_img.foreground, edges, n_points), seg_img
+    surface, counts = _blocks(depth, camera, T_base_camera, seg_img.core, SURFACE_VOXEL_MM)
+    gain = float(np.sqrt(np.mean(1.0 / counts))) if len(counts) else 1.0
+    return SceneSegment(index, points, surface, seg_img.foreground, edges, n_points, gain), seg_img
 
 
 def _pixel_points(depth: np.ndarray, camera: Camera, T_base_camera: np.ndarray, pixels: np.ndarray) -> np.ndarray:
@@ -436,8 +440,15 @@ def _block_average(
     A 3D voxel grid does not: with noise of the order of the voxel, a surface straddles two voxel
     layers whose centroids sit above and below it (measured rmse 0.7 mm for 0.5 mm noise).
     """
+    return _blocks(depth, camera, T_base_camera, pixels, cell_mm)[0]
+
+
+def _blocks(
+    depth: np.ndarray, camera: Camera, T_base_camera: np.ndarray, pixels: np.ndarray, cell_mm: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """_block_average's points, and how many pixels each averages."""
     if len(pixels) == 0:
-        return np.zeros((0, 3))
+        return np.zeros((0, 3)), np.ones(0, dtype=np.int64)
     z = depth.ravel()[pixels]
     b = max(1, int(round(cell_mm * camera.fx / float(np.median(z)))))
     v, u = np.divmod(pixels, camera.width)
@@ -445,7 +456,7 @@ def _block_average(
     key = (v // b) * (camera.width // b + 1) + (u // b)
     _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
     mean = np.stack([np.bincount(inverse, pts[:, k]) for k in range(3)], axis=1) / counts[:, None]
-    return mean @ T_base_camera[:3, :3].T + T_base_camera[:3, 3]
+    return mean @ T_base_camera[:3, :3].T + T_base_camera[:3, 3], counts
 
 
 def _footprint_extent(points: np.ndarray, plane: Plane) -> float:
@@ -468,8 +479,13 @@ def _footprint_extent(points: np.ndarray, plane: Plane) -> float:
 
 NOISE_TOLERANCE_SIGMAS = 3.0  # depth inliers within 3 sigma of the measured noise (at least the param)
 EDGE_HEIGHT_STEPS = 2.0  # outline lower than 2 x the belt-removal height cannot show as an edge
-NOISE_RMSE_SIGMAS = 3.2  # segment rmse allowed up to 3.2 sigma of a surface point (at least the recipe's);
-# true poses of brackets at 1.5 mm noise measured 2.3-3 sigma, mixed pixels along the tall flange
+NOISE_RMSE_SIGMAS = 3.2  # segment rmse allowed up to 3.2 sigma of its surface points (at least the recipe's);
+# true poses of brackets at 1.5 mm noise measured 2.3-3 sigma of a full block, mixed pixels along
+# the tall flange. The sigma is the segment's own (SceneSegment.surface_noise_gain), not a full
+# block's: a Z bracket standing on its end shows the camera 3 mm strips, whose blocks hold a few
+# pixels each, and its true pose measured 0.55-0.57 mm rmse at 0.5 mm stereo noise, 4.2-4.6 full
+# blocks' sigma. Over its own sigma, true poses measured (80 single scenes each) at most 1.75
+# (stereo: Z bracket; demo parts 1.45) and 2.81 (time of flight: demo parts; Z bracket 2.09).
 
 
 # A noisy sensor's outline (mixed pixels smeared over ~2 mm at 1.5 mm noise) is neither as sharp
@@ -533,6 +549,13 @@ def frame_limits(params: DetectParams, noise: SensorNoise | None = None) -> veri
     )
 
 
+def segment_limits(params: DetectParams, noise: SensorNoise | None, segment: SceneSegment) -> verify.Limits:
+    """frame_limits, with the rmse floor of this segment's surface points (NOISE_RMSE_SIGMAS)."""
+    limits = frame_limits(params, noise)
+    depth_mm = (noise or SensorNoise()).depth_mm
+    return replace(limits, rmse_floor_mm=NOISE_RMSE_SIGMAS * depth_mm * segment.surface_noise_gain)
+
+
 def _verify(model, fit, T_base_camera, depth, camera, segment, params, plane=None, noise=None, blocked=None):
     """Verify a refined pose (fit: a fine.FineResult, or a bare 4x4 pose, as for a known truth).
     A fit abandoned in its first gate is rejected unrendered (_abandoned)."""
@@ -541,7 +564,7 @@ def _verify(model, fit, T_base_camera, depth, camera, segment, params, plane=Non
         return _abandoned(model, refinement)
     T = fit if refinement is None else refinement.T_base_part
     return verify.verify(
-        model, T, T_base_camera, depth, camera, segment.surface, frame_limits(params, noise), segment.edges,
+        model, T, T_base_camera, depth, camera, segment.surface, segment_limits(params, noise, segment), segment.edges,
         plane=plane, blocked=blocked,
         rotation_sigma_deg=None if refinement is None else float(np.degrees(np.max(refinement.sigma_mm[:3]))),
     )

@@ -172,3 +172,44 @@ def test_a_part_found_on_one_of_its_pieces_is_fitted_again_with_the_others(z_bra
         m.setattr(D._FrameMatcher, "_with_its_fragments", lambda *args: None)
         assert bench_outcomes(scene, z_bracket, 2)[2][7] == "accepted_wrong", "precondition: accepted off on one piece"
     assert_every_part_found_and_nothing_else(*bench_outcomes(scene, z_bracket, 2)[1:])
+
+
+@pytest.mark.parametrize("index", [36, 181])
+def test_a_sheet_on_its_side_is_allowed_the_rmse_its_narrow_strips_give(z_bracket, index):
+    """Stereo singles, seed 0: a bracket on its side shows the camera its 3 mm top edges, and the
+    segment's surface points average the few pixels of the strip a 2 mm block holds, not the 16 of
+    a full block. Its true pose measured 0.55-0.57 mm rmse at 0.5 mm noise, over the recipe's
+    0.5 mm and over 3.2 sigma of a full block's point (0.39 mm): scene 181 was rejected for it
+    alone. The floor comes from the segment's own blocks (SceneSegment.surface_noise_gain)."""
+    from perception import detect as D
+    from sim_drivers import perception_bench as pb
+
+    scene = pb.make_scene(index, "single", z_bracket, "stereo", 0)
+    truth = scene.parts[0]
+    seg, segment = _segment_holding(scene, z_bracket, truth.object_id)
+    model = z_bracket.by_name[truth.name]
+    frame_floor = D.frame_limits(pb.DETECT_PARAMS, seg.noise).rmse_floor_mm
+    old_max = max(model.spec.max_rmse_mm, frame_floor)
+    at_truth = verify.segment_fit(model, truth.T_base_object, segment.surface, D.frame_limits(
+        pb.DETECT_PARAMS, seg.noise).tolerance_mm)["rmse_mm"]
+    assert at_truth > old_max, "precondition: the true pose's rmse fails a full block's floor"
+    # the strip's blocks hold a few pixels: a point's sigma is over twice a full block's
+    assert segment.surface_noise_gain * seg.noise.depth_mm > 2.0 * seg.noise.surface_mm
+    v = D._verify(model, truth.T_base_object, pb.T_BASE_CAMERA, scene.depth, pb.CAMERA, segment, pb.DETECT_PARAMS,
+                  seg.plane, seg.noise)
+    assert "rmse" not in v.reason, v.reason
+    assert_every_part_found_and_nothing_else(*bench_outcomes(scene, z_bracket)[1:])
+
+
+def test_a_full_segment_keeps_the_rmse_floor_of_its_full_blocks(holder):
+    """A demo part's wide faces on stereo: most of its surface blocks are full, so its points'
+    sigma is within a third of a full block's, and so is the rmse floor (no slack gained where
+    the surface is wide)."""
+    from perception import detect as D
+    from sim_drivers import perception_bench as pb
+
+    scene = pb.make_scene(0, "single", holder, "stereo", 0)
+    seg, segment = _segment_holding(scene, holder, scene.parts[0].object_id)
+    full_blocks_floor = D.frame_limits(pb.DETECT_PARAMS, seg.noise).rmse_floor_mm
+    floor = D.segment_limits(pb.DETECT_PARAMS, seg.noise, segment).rmse_floor_mm
+    assert full_blocks_floor <= floor < 1.35 * full_blocks_floor, (floor, full_blocks_floor)
