@@ -98,6 +98,14 @@ MAX_TRUNCATION = 0.02  # share of the model outside the image (as verify.Limits)
 # instead (detect._FrameMatcher._carve_by_smeared), and judged again on that piece.
 MIN_FITNESS = 0.85
 AMBIGUITY_MARGIN = 0.02  # inlier ratio another pose must come within to make the pose ambiguous
+# The returns judged are those above the belt in the prediction or in the observation; the
+# observation's height taken as the median of SEEN_ABOVE_MEDIAN_PX x SEEN_ABOVE_MEDIAN_PX pixels.
+# The window holds ~10^4 belt returns, and 1 % of returns fly (half of them toward the camera):
+# ~60 picked for lying above the belt, every one an outlier. Over a flat bracket's 7000 returns
+# judged that is under 1 %; over a Z bracket on its side (two 3 mm strips, ~1400) it was 4-7 %,
+# and its true poses in time-of-flight clutter explained 0.90-0.94 of them (seed 0, scene 5),
+# 0.96-0.99 without. (The acceptance figures above were measured with them.)
+SEEN_ABOVE_MEDIAN_PX = 3
 SOURCE = "smeared"
 
 
@@ -392,7 +400,7 @@ def _scores(scene: _Scene, sharp: np.ndarray, predicted: np.ndarray, sigma_px: f
     nothing against the pose; seen behind it, the pose claims material the camera saw through."""
     tol = CAUCHY_SIGMAS * scene.noise_mm
     with np.errstate(invalid="ignore"):
-        above = ((scene.belt - predicted) > tol) | ((scene.belt - scene.observed) > tol)
+        above = ((scene.belt - predicted) > tol) | _seen_above(scene.belt - scene.observed, tol)
         hidden = scene.near_others & (scene.observed < predicted - tol)
     judged = above & scene.compared(sharp) & ~hidden
     r = (scene.observed - predicted)[judged]
@@ -405,6 +413,16 @@ def _scores(scene: _Scene, sharp: np.ndarray, predicted: np.ndarray, sigma_px: f
         "smear_rmse_mm": float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("inf"),
         "smear_sigma_px": float(sigma_px),
     }
+
+
+def _seen_above(height: np.ndarray, tol: float) -> np.ndarray:
+    """Where the observation stands above the belt by more than tol, taken on the median of the
+    3 x 3 pixels around (SEEN_ABOVE_MEDIAN_PX): a surface, not a flying pixel or a noise tail,
+    which a return picked for its own height would be (an outlier to any pose that predicts belt
+    there). No return counts as belt."""
+    if SEEN_ABOVE_MEDIAN_PX <= 1:
+        return height > tol
+    return ndimage.median_filter(np.nan_to_num(height, nan=0.0), SEEN_ABOVE_MEDIAN_PX, mode="nearest") > tol
 
 
 def judge(scores: dict[str, float], noise_mm: float) -> list[str]:
@@ -497,7 +515,7 @@ def match(
         twinned.add(id(f))
         scene_of.update({id(g): scene for _, g in [(model, f), *twins]})
         fits += [(model, f), *twins]
-    return _judged(_with_the_best_s_twins(fits, twinned, scene_of, sigma0), frame, segment_pixels)
+    return _judged(_with_the_best_s_twins(fits, twinned, scene_of, sigma0), frame, segment_pixels, blocked)
 
 
 # a best fit that is a twin gets its own twins fitted; one of those may be the best then, and so on
@@ -541,7 +559,7 @@ def known_pose(
         return None
     f = fit(model, T_base_part, scene, sigma0, pose_fixed=True)
     # the known pose stays first: a twin must beat it to be chosen, as in match
-    outcome = _judged([(model, f), *_twins(model, f, scene, sigma0)], frame, segment_pixels)
+    outcome = _judged([(model, f), *_twins(model, f, scene, sigma0)], frame, segment_pixels, blocked)
     return None if outcome is None else outcome.verdict
 
 
@@ -609,24 +627,65 @@ def _fitted_both_ways(model: PartModel, T: np.ndarray, scene: _Scene, sigma0: fl
     return max(fits, key=lambda g: g.scores["smear_inlier_ratio"])
 
 
-def _judged(fits, frame: Frame, segment_pixels) -> Outcome | None:
-    """The best fit judged; another distinct pose within AMBIGUITY_MARGIN makes it ambiguous."""
+def _judged(fits, frame: Frame, segment_pixels, blocked=None) -> Outcome | None:
+    """The likeliest fit judged (_likeliest); another distinct pose within AMBIGUITY_MARGIN of its
+    inlier ratio makes it ambiguous, unless the returns where the two predictions differ
+    decisively favour it (evidence)."""
     if not fits:
         return None
     ranked = sorted(fits, key=lambda mf: -mf[1].scores["smear_inlier_ratio"])  # stable: ties keep order
-    model, best = ranked[0]
+    model, best = _likeliest(ranked, frame, blocked)
     rendering = render_model(model, invert(frame.T_base_camera) @ best.T_base_part, frame.camera)
     scores = dict(best.scores)
     scores.update(_verify_names(scores, best, segment_pixels, rendering, frame.camera))
     failures = judge(scores, frame.noise_mm)
-    rival = next((f for m, f in ranked[1:] if not (m is model and same_pose(
-        f.T_base_part, best.T_base_part, model.symmetry_group, SAME_POSE_MM, SAME_POSE_DEG))), None)
-    if not failures and rival is not None and (
-            rival.scores["smear_inlier_ratio"] >= best.scores["smear_inlier_ratio"] - AMBIGUITY_MARGIN):
-        failures.append(f"{AMBIGUOUS}: another pose explains the smeared returns as well "
-                        f"({rival.scores['smear_inlier_ratio']:.3f} vs {best.scores['smear_inlier_ratio']:.3f})")
+    if not failures:
+        rival = next((f for m, f in _contenders(model, best, ranked)
+                      if not _favours(model, best, m, f, frame, blocked)), None)
+        if rival is not None:
+            failures.append(f"{AMBIGUOUS}: another pose explains the smeared returns as well "
+                            f"({rival.scores['smear_inlier_ratio']:.3f} vs {best.scores['smear_inlier_ratio']:.3f})")
     reason = "; ".join(failures) if failures else "ok"
     return Outcome(model, best.T_base_part, Verdict(not failures, reason, scores, rendering))
+
+
+# The inlier ratio counts returns within 3 sigma, and poses can differ mostly inside that: on
+# time-of-flight clutter (seed 0) a Z bracket lying flat explained 0.989 of the returns and its
+# half turn 0.983-0.987 (scenes 8 and 46), and in scene 35 a pose 20 mm off, on a segment that
+# held a neighbour's piece too, explained 0.992 and the true pose 0.990. Over the 6000-8000
+# pixels where the two predictions differ, the likelihood ratio favoured the truth by 2000-8500
+# nats (0.3-1.1 a pixel; decisive is DECISIVE_NATS and DECISIVE_NATS_PER_PIXEL).
+LIKELIEST_ROUNDS = 3  # a fit the returns favour over the best may itself be beaten by another
+
+
+def _likeliest(ranked, frame: Frame, blocked):
+    """The best fit by inlier ratio, or a distinct fit of the same model within AMBIGUITY_MARGIN of
+    it that the returns decisively favour over it (evidence), and so on."""
+    model, best = ranked[0]
+    for _ in range(LIKELIEST_ROUNDS):
+        better = next(((m, f) for m, f in _contenders(model, best, ranked)
+                       if m is model and _favours(model, f, m, best, frame, blocked)), None)
+        if better is None:
+            break
+        model, best = better
+    return model, best
+
+
+def _contenders(model: PartModel, best: SmearFit, ranked):
+    """The fits other than `best` whose inlier ratio comes within AMBIGUITY_MARGIN of its (or
+    above), and that are another pose (another model, or this one farther than SAME_POSE)."""
+    floor = best.scores["smear_inlier_ratio"] - AMBIGUITY_MARGIN
+    return [(m, f) for m, f in ranked if f is not best and f.scores["smear_inlier_ratio"] >= floor
+            and not (m is model and same_pose(f.T_base_part, best.T_base_part, model.symmetry_group,
+                                              SAME_POSE_MM, SAME_POSE_DEG))]
+
+
+def _favours(model: PartModel, a: SmearFit, other_model: PartModel, b: SmearFit, frame: Frame, blocked) -> bool:
+    """Do the returns decisively favour fit a over fit b (one model's poses only)?"""
+    if other_model is not model:
+        return False
+    told = evidence(model, a.T_base_part, b.T_base_part, frame, blocked)
+    return told.decisive and told.nats > 0
 
 
 def _verify_names(scores, best: SmearFit, segment_pixels, rendering, camera) -> dict[str, float]:

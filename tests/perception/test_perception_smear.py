@@ -10,7 +10,12 @@ import dataclasses
 
 import numpy as np
 import pytest
-from perception_scenes import bench_outcomes, box_object, demo_scene
+from perception_scenes import (
+    assert_every_part_found_and_nothing_else,
+    bench_outcomes,
+    box_object,
+    demo_scene,
+)
 
 from perception import detect as D
 from perception import smear, sweep
@@ -508,3 +513,74 @@ def test_the_compiled_normal_equations_are_numpys(holder, seed):
         H_fixed, g_fixed = s.normal_equations(predicted, compared, centre, blur_column, r, w, True)
         assert not H_fixed[:3].any() and not H_fixed[:, :3].any() and not g_fixed[:3].any()
         np.testing.assert_allclose(H_fixed[3, 3], H_ref[3, 3], rtol=1e-12)
+
+
+def test_a_single_return_above_the_belt_is_not_judged_but_a_strip_of_them_is():
+    height = np.zeros((14, 14))
+    height[2, 2] = 9.0  # a flying pixel
+    height[2, 8] = height[3, 9] = 9.0  # two, diagonal neighbours
+    height[6:8, 1:11] = 9.0  # a strip two pixels wide: a 3 mm wall's top edge is five
+    height[10:13, 4:7] = 9.0  # a small patch
+    height[11, 10] = np.nan  # no return: belt
+    seen = smear._seen_above(height, 4.5)
+    assert not seen[:4].any() and not seen[11, 10]
+    # a surface is seen but for its corners (a median), and not widened
+    assert seen[6:8, 2:10].all() and seen[11, 4:7].all() and seen[10:13, 5].all()
+    assert seen.sum() == 16 + 5
+
+
+def test_a_thin_part_standing_in_clutter_is_not_judged_by_the_belts_flying_pixels(z_bracket, monkeypatch):
+    """Time-of-flight clutter, seed 0, scene 5: three Z brackets on their sides (two 3 mm strips
+    each, ~1400 returns judged). Picked because they lie above the belt, the window's flying
+    pixels and noise tails were 4-7 % of what their true poses were judged on (each an outlier),
+    and the true poses explained 0.90-0.94 of the returns, one of them by 0.001 over the 0.90 the
+    smeared judgement needs. Left out, the same poses explain 0.95 or more."""
+    scene = pb.make_scene(5, "clutter", z_bracket, "tof", 0)
+    standing = [t for t in scene.parts if abs(t.T_base_object[2, 2]) < 0.2]
+    assert len(standing) == 3
+
+    def ratios():
+        out = []
+        for t in standing:
+            seg, segment, blocked = _segment_of(scene.points_camera, scene.depth, scene.object_ids, t.object_id,
+                                                z_bracket)
+            frame = smear.Frame(np.asarray(scene.depth, float), pb.CAMERA, pb.T_BASE_CAMERA, seg.plane,
+                                seg.noise.depth_mm, seg.noise.edge_band_px)
+            sigma0 = smear.first_sigma_px(frame.edge_band_px)
+            window = smear._scene_for(z_bracket.by_name[t.name], t.T_base_object, frame, sigma0, blocked)
+            f = smear.fit(z_bracket.by_name[t.name], t.T_base_object, window, sigma0, pose_fixed=True)
+            out.append(f.scores["smear_inlier_ratio"])
+        return np.array(out)
+
+    with monkeypatch.context() as m:
+        m.setattr(smear, "SEEN_ABOVE_MEDIAN_PX", 1)  # every return above the belt judged
+        before = ratios()
+    assert before.min() < smear.MIN_INLIER_RATIO + 0.01, f"precondition: a true pose near the bar {before}"
+    after = ratios()
+    assert after.min() >= 0.95 and (after > before + 0.02).all(), (before, after)
+
+
+def test_a_half_turn_the_inlier_ratio_cannot_tell_is_told_by_the_likelihood(z_bracket, monkeypatch):
+    """Time-of-flight clutter, seed 0, scene 8: a Z bracket lying flat and its half turn on the
+    belt differ over ~7400 pixels, mostly within the 3 sigma the inlier ratio counts (0.989 and
+    0.983 of the returns explained). Where the two predictions differ, the returns favour the
+    truth by ~4500 nats: decisive, so the half turn makes the pose no ambiguity."""
+    scene = pb.make_scene(8, "clutter", z_bracket, "tof", 0)
+    with monkeypatch.context() as m:
+        m.setattr(smear, "evidence", lambda *args, **kwargs: smear.Evidence(0.0, 0))
+        _, _, outcomes = bench_outcomes(scene, z_bracket)
+        assert "rejected" in outcomes.values(), f"precondition: rejected as ambiguous without the likelihood {outcomes}"
+    assert_every_part_found_and_nothing_else(*bench_outcomes(scene, z_bracket)[1:])
+
+
+def test_a_fit_the_likelihood_favours_is_chosen_over_one_with_a_higher_inlier_ratio(z_bracket, monkeypatch):
+    """Time-of-flight clutter, seed 0, scene 35: a flat Z bracket's segment holds a piece of its
+    neighbour too. A fit 20 mm off explained 0.992 of the returns, the true pose 0.990; the
+    returns where their predictions differ favour the truth by ~8500 nats, so it is the one
+    judged (and the pose 20 mm off, beaten decisively, is no rival)."""
+    scene = pb.make_scene(35, "clutter", z_bracket, "tof", 0)
+    with monkeypatch.context() as m:
+        m.setattr(smear, "LIKELIEST_ROUNDS", 0)
+        _, _, outcomes = bench_outcomes(scene, z_bracket)
+        assert "rejected" in outcomes.values(), f"precondition: rejected judged on the higher ratio {outcomes}"
+    assert_every_part_found_and_nothing_else(*bench_outcomes(scene, z_bracket)[1:])
