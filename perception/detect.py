@@ -123,7 +123,7 @@ class SceneSegment:
     cluster_points: int  # voxels in the cluster
     # 1-sigma of a `surface` point per mm of depth noise: sqrt(mean(1 / pixels in its block)). A
     # full block of b x b pixels gives 1 / b; the blocks a 3 mm wall's top edge cuts hold 1-6.
-    surface_noise_gain: float = 1.0
+    surface_noise_gain: float
 
 
 @dataclass(frozen=True, eq=False)
