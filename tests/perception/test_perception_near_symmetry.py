@@ -359,14 +359,16 @@ def _smeared_fits_need_not_explain_their_segment(m, D):
 
 
 @pytest.mark.parametrize(("index", "weakened"), [(1, _footprint_turns_only),
-                                                 (1, _smeared_fits_need_not_explain_their_segment)])
+                                                 (40, _smeared_fits_need_not_explain_their_segment)])
 def test_an_untuned_thin_bracket_in_time_of_flight_clutter_is_never_accepted_off(z_bracket, monkeypatch, index,
                                                                                  weakened):
     """The Z bracket was made late and benched from its bare mesh. In time-of-flight clutter (seed 0)
     scene 1 accepted it through the smear half turned about its top flange, 23 mm off: its foot is
     3 mm high, within the noise of the belt, and the footprint's half turn did not look alike.
     Turned about its top too, the scene accepted one beside a distractor through the smear, its
-    prediction explaining 0.74 of the segment (true poses: at least 0.885)."""
+    prediction explaining 0.74 of the segment (true poses: at least 0.885). Since the smeared
+    judgement lets the likelihood choose between fits alike, scene 1 no longer does; scene 40 does:
+    without the bar, a bracket is accepted on a distractor's segment, explaining 0.59 of it."""
     from perception import detect as D
     from sim_drivers import perception_bench as pb
 
