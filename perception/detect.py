@@ -68,6 +68,11 @@ SAME_POSE_MM, SAME_POSE_DEG = 1.0, 1.0
 # time-of-flight brackets by up to 0.85 mm and 0.8 deg, towards the truth (bench seeds 0 and 2,
 # clutter); a move beyond this is a disagreement, not a polish
 POLISH_AGREE_MM, POLISH_AGREE_DEG = 1.5, 1.5
+# Nor is a polish taken where the returns, through the polish's own blur, favour the pose it
+# started from (smear.evidence: the likelihood under the sensor's noise, where the fit minimises a
+# robust cost 3 sigma wide): a Z bracket on its hull face in time-of-flight clutter (seed 1, scene
+# 22) was polished from 0.09 deg off to 1.03 deg, the likelihood 22 nats against.
+POLISH_MIN_NATS = 0.0
 OVERSIZE_RATIO = 1.3  # a footprint beyond 1.3 x the largest model diameter cannot be one part
 UNEXPLAINED = "no model's top view explains the footprint"  # how that rejection's reason starts
 # A recentred placement is refined only where the model's top view explains the segment's
@@ -1193,9 +1198,12 @@ class _FrameMatcher:
         self.timings["polish"] += (time.perf_counter() - t) * 1e3
 
     def _polished(self, segment: SceneSegment, best: Candidate, frame: smear.Frame) -> Candidate:
-        f = smear.polish(best.model, best.T_base_part, frame, _others(self.labels, segment))
+        blocked = _others(self.labels, segment)
+        f = smear.polish(best.model, best.T_base_part, frame, blocked)
         if f is None or smear.judge(f.scores, frame.noise_mm):
             return best  # not a part the smear judges, or one its prediction does not explain
+        if smear.evidence(best.model, f.T_base_part, best.T_base_part, frame, blocked, f.sigma_px).nats < POLISH_MIN_NATS:
+            return best  # the returns favour the pose the polish started from
         # the part's centroid, not its origin: a CAD file may put the origin anywhere
         centroid = best.model.points.mean(axis=0)[None]
         shift_mm = float(np.linalg.norm(transform_points(f.T_base_part, centroid)

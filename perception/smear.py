@@ -754,10 +754,11 @@ def _neg_log_likelihood(r: np.ndarray, noise_mm: float) -> np.ndarray:
 
 
 def evidence(model: PartModel, T_a: np.ndarray, T_b: np.ndarray, frame: Frame,
-             blocked: np.ndarray | None = None) -> Evidence:
+             blocked: np.ndarray | None = None, sigma_px: float | None = None) -> Evidence:
     """Which of two poses of one model the returns favour, each predicted as this path predicts
-    a part (over the belt, blurred by the frame's first smear width), compared on the pixels
-    where the two predictions differ. Works on any sensor: a sharp one's blur is a pixel."""
+    a part (over the belt, blurred by the frame's first smear width, or by sigma_px), compared on
+    the pixels where the two predictions differ. Works on any sensor: a sharp one's blur is a
+    pixel."""
     sigma0 = first_sigma_px(frame.edge_band_px)
     windows = [window_for(model, T, frame.camera, frame.T_base_camera, sigma0) for T in (T_a, T_b)]
     if None in windows:
@@ -767,7 +768,8 @@ def evidence(model: PartModel, T_a: np.ndarray, T_b: np.ndarray, frame: Frame,
     scene = _Scene(frame.depth, frame.camera, frame.T_base_camera, frame.plane, window, blocked, frame.noise_mm,
                    int(np.ceil(BLUR_REACH_SIGMAS * sigma0)))
     sharp_a, sharp_b = scene.unblurred(model, T_a), scene.unblurred(model, T_b)
-    pred_a, pred_b = scene.blurred(sharp_a, sigma0), scene.blurred(sharp_b, sigma0)
+    blur = sigma0 if sigma_px is None else sigma_px
+    pred_a, pred_b = scene.blurred(sharp_a, blur), scene.blurred(sharp_b, blur)
     telling = ((scene.compared(sharp_a) | scene.compared(sharp_b))
                & (np.abs(pred_a - pred_b) > DIFFERS_SIGMAS * frame.noise_mm))
     observed = scene.observed[telling]

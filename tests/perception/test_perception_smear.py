@@ -584,3 +584,19 @@ def test_a_fit_the_likelihood_favours_is_chosen_over_one_with_a_higher_inlier_ra
         _, _, outcomes = bench_outcomes(scene, z_bracket)
         assert "rejected" in outcomes.values(), f"precondition: rejected judged on the higher ratio {outcomes}"
     assert_every_part_found_and_nothing_else(*bench_outcomes(scene, z_bracket)[1:])
+
+
+def test_a_polish_the_returns_do_not_favour_is_not_taken(z_bracket, monkeypatch):
+    """Time-of-flight clutter, seed 1, scene 22: a Z bracket resting on its hull face, accepted by
+    the normal path 0.09 deg off. Fitted through the smear it turned 1 deg about the belt normal
+    (1.03 deg off: accepted wrong), its blur widened to 4.0 px (the frame's is 3.7); through that
+    blur the returns favour the pose it started from (~22 nats), so that pose is kept."""
+    scene = pb.make_scene(22, "clutter", z_bracket, "tof", 1)
+    with monkeypatch.context() as m:
+        m.setattr(D, "POLISH_MIN_NATS", -np.inf)  # every polish that explains the part taken
+        _, _, outcomes = bench_outcomes(scene, z_bracket, 1)
+        assert outcomes[4] == "accepted_wrong", f"precondition: polished off {outcomes}"
+    _, scored, outcomes = bench_outcomes(scene, z_bracket, 1)
+    assert_every_part_found_and_nothing_else(scored, outcomes)
+    kept = dict(zip([t.object_id for t in scene.parts], scored["per_part"], strict=True))[4][2]
+    assert kept["r_err_deg"] < 0.5, kept  # the normal fit's pose
