@@ -1202,8 +1202,6 @@ class _FrameMatcher:
         f = smear.polish(best.model, best.T_base_part, frame, blocked)
         if f is None or smear.judge(f.scores, frame.noise_mm):
             return best  # not a part the smear judges, or one its prediction does not explain
-        if smear.evidence(best.model, f.T_base_part, best.T_base_part, frame, blocked, f.sigma_px).nats < POLISH_MIN_NATS:
-            return best  # the returns favour the pose the polish started from
         # the part's centroid, not its origin: a CAD file may put the origin anywhere
         centroid = best.model.points.mean(axis=0)[None]
         shift_mm = float(np.linalg.norm(transform_points(f.T_base_part, centroid)
@@ -1216,6 +1214,8 @@ class _FrameMatcher:
                       f"{shift_mm:.2f} mm and {turn_deg:.2f} deg (at most {POLISH_AGREE_MM} mm and "
                       f"{POLISH_AGREE_DEG} deg)")
             return replace(best, verdict=replace(best.verdict, accepted=False, reason=reason, scores=scores))
+        if smear.evidence(best.model, f.T_base_part, best.T_base_part, frame, blocked, f.sigma_px).nats < POLISH_MIN_NATS:
+            return best  # the returns favour the pose the polish started from
         return replace(best, T_base_part=f.T_base_part, verdict=replace(best.verdict, scores=scores))
 
     def _last_resorts(self) -> list[_Work]:
