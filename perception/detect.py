@@ -150,18 +150,13 @@ class Candidate:
 class SensorNoise:
     """What the frame itself says about the sensor (perception.preprocess.estimate_*).
 
-    depth_mm: 1-sigma depth noise; edge_band_px: how far mixed pixels reach from a depth step;
-    surface_mm: 1-sigma of a segment surface point (a block average of surface_block_px pixels).
+    depth_mm: 1-sigma depth noise; edge_band_px: how far mixed pixels reach from a depth step.
+    (A segment surface point's sigma is the segment's own: SceneSegment.surface_noise_gain.)
     """
 
     depth_mm: float = 0.0
     edge_band_px: int = 1
-    surface_block_px: int = 1
     band_measured: bool = False  # edge_band_px from this frame's tall steps, not from frames before
-
-    @property
-    def surface_mm(self) -> float:
-        return self.depth_mm / max(self.surface_block_px, 1)
 
 
 class EdgeBandMemory:
@@ -299,12 +294,8 @@ def segment_scene(
         seg_images.append(seg_img)
         segments.append(segment)
     t = timer.add("segment", t)
-    block = 1
-    if segments:
-        z = float(np.median(np.abs(transform_points(invert(T_base_camera), segments[0].points)[:, 2])))
-        block = max(1, int(round(SURFACE_VOXEL_MM * camera.fx / max(z, 1e-6))))
     band = preprocess.estimate_edge_band_px(seg_images)
-    noise = SensorNoise(noise_mm, band if band is not None else (unmeasured_band_px or 1), block, band is not None)
+    noise = SensorNoise(noise_mm, band if band is not None else (unmeasured_band_px or 1), band is not None)
     timer.add("noise", t)
     return SceneSegmentation(segments, plane, timer.ms, noise)
 
@@ -533,7 +524,8 @@ def _rest(params: DetectParams, plane: Plane | None) -> dict:
 
 
 def frame_limits(params: DetectParams, noise: SensorNoise | None = None) -> verify.Limits:
-    """The verification limits for a frame with this measured noise."""
+    """The verification limits for a frame with this measured noise (the rmse floor is each
+    segment's: segment_limits)."""
     noise = noise or SensorNoise()
     max_edge_error, min_coverage, coverage_gate = _outline_limits(params, noise)
     return verify.Limits(
@@ -544,7 +536,6 @@ def frame_limits(params: DetectParams, noise: SensorNoise | None = None) -> veri
         coverage_gate_mm=coverage_gate,
         min_edge_height_mm=EDGE_HEIGHT_STEPS * params.plane_distance_mm,
         edge_band_px=noise.edge_band_px,
-        rmse_floor_mm=NOISE_RMSE_SIGMAS * noise.surface_mm,
         max_support_gap_mm=max(params.max_support_gap_mm, SUPPORT_GAP_SIGMAS * noise.depth_mm),
         max_rotation_sigma_deg=(min(params.max_rotation_sigma_deg, NOISY_ROTATION_SIGMA_DEG)
                                 if noise.depth_mm > NOISY_SENSOR_MM else params.max_rotation_sigma_deg),

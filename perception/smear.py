@@ -634,14 +634,14 @@ def _judged(fits, frame: Frame, segment_pixels, blocked=None) -> Outcome | None:
     if not fits:
         return None
     ranked = sorted(fits, key=lambda mf: -mf[1].scores["smear_inlier_ratio"])  # stable: ties keep order
-    model, best = _likeliest(ranked, frame, blocked)
+    favours = _Likelihoods(frame, blocked).favours
+    model, best = _likeliest(ranked, favours)
     rendering = render_model(model, invert(frame.T_base_camera) @ best.T_base_part, frame.camera)
     scores = dict(best.scores)
     scores.update(_verify_names(scores, best, segment_pixels, rendering, frame.camera))
     failures = judge(scores, frame.noise_mm)
     if not failures:
-        rival = next((f for m, f in _contenders(model, best, ranked)
-                      if not _favours(model, best, m, f, frame, blocked)), None)
+        rival = next((f for m, f in _contenders(model, best, ranked) if not favours(model, best, m, f)), None)
         if rival is not None:
             failures.append(f"{AMBIGUOUS}: another pose explains the smeared returns as well "
                             f"({rival.scores['smear_inlier_ratio']:.3f} vs {best.scores['smear_inlier_ratio']:.3f})")
@@ -658,13 +658,12 @@ def _judged(fits, frame: Frame, segment_pixels, blocked=None) -> Outcome | None:
 LIKELIEST_ROUNDS = 3  # a fit the returns favour over the best may itself be beaten by another
 
 
-def _likeliest(ranked, frame: Frame, blocked):
-    """The best fit by inlier ratio, or a distinct fit of the same model within AMBIGUITY_MARGIN of
-    it that the returns decisively favour over it (evidence), and so on."""
+def _likeliest(ranked, favours):
+    """The best fit by inlier ratio, or a distinct fit within AMBIGUITY_MARGIN of it that the
+    returns decisively favour over it (favours), and so on."""
     model, best = ranked[0]
     for _ in range(LIKELIEST_ROUNDS):
-        better = next(((m, f) for m, f in _contenders(model, best, ranked)
-                       if m is model and _favours(model, f, m, best, frame, blocked)), None)
+        better = next(((m, f) for m, f in _contenders(model, best, ranked) if favours(m, f, model, best)), None)
         if better is None:
             break
         model, best = better
@@ -680,12 +679,24 @@ def _contenders(model: PartModel, best: SmearFit, ranked):
                                               SAME_POSE_MM, SAME_POSE_DEG))]
 
 
-def _favours(model: PartModel, a: SmearFit, other_model: PartModel, b: SmearFit, frame: Frame, blocked) -> bool:
-    """Do the returns decisively favour fit a over fit b (one model's poses only)?"""
-    if other_model is not model:
-        return False
-    told = evidence(model, a.T_base_part, b.T_base_part, frame, blocked)
-    return told.decisive and told.nats > 0
+class _Likelihoods:
+    """Which of two fits the returns decisively favour (evidence), each pair compared once: the
+    ratio is antisymmetric, and the choice of the likeliest and the ambiguity check ask both ways."""
+
+    def __init__(self, frame: Frame, blocked):
+        self.frame, self.blocked = frame, blocked
+        self._told: dict[tuple[int, int], Evidence] = {}
+
+    def favours(self, model_a: PartModel, a: SmearFit, model_b: PartModel, b: SmearFit) -> bool:
+        """Do the returns decisively favour fit a over fit b? (Only poses of one model compare.)"""
+        if model_a is not model_b:
+            return False
+        if (id(a), id(b)) not in self._told:
+            told = evidence(model_a, a.T_base_part, b.T_base_part, self.frame, self.blocked)
+            self._told[id(a), id(b)] = told
+            self._told[id(b), id(a)] = Evidence(-told.nats, told.pixels)
+        told = self._told[id(a), id(b)]
+        return told.decisive and told.nats > 0
 
 
 def _verify_names(scores, best: SmearFit, segment_pixels, rendering, camera) -> dict[str, float]:

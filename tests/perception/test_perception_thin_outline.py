@@ -174,6 +174,17 @@ def test_a_part_found_on_one_of_its_pieces_is_fitted_again_with_the_others(z_bra
     assert_every_part_found_and_nothing_else(*bench_outcomes(scene, z_bracket, 2)[1:])
 
 
+def _full_block_sigma_mm(segment, noise) -> float:
+    """1-sigma of a surface point averaging a full block (b x b pixels, b ~ the 2 mm block at the
+    segment's depth), as the rmse floor assumed for every segment before it took their own."""
+    from perception import detect as D
+    from perception.geometry import invert, transform_points
+    from sim_drivers import perception_bench as pb
+
+    z = float(np.median(transform_points(invert(pb.T_BASE_CAMERA), segment.surface)[:, 2]))
+    return noise.depth_mm / max(1, round(D.SURFACE_VOXEL_MM * pb.CAMERA.fx / z))
+
+
 @pytest.mark.parametrize("index", [36, 181])
 def test_a_sheet_on_its_side_is_allowed_the_rmse_its_narrow_strips_give(z_bracket, index):
     """Stereo singles, seed 0: a bracket on its side shows the camera its 3 mm top edges, and the
@@ -188,13 +199,13 @@ def test_a_sheet_on_its_side_is_allowed_the_rmse_its_narrow_strips_give(z_bracke
     truth = scene.parts[0]
     seg, segment = _segment_holding(scene, z_bracket, truth.object_id)
     model = z_bracket.by_name[truth.name]
-    frame_floor = D.frame_limits(pb.DETECT_PARAMS, seg.noise).rmse_floor_mm
-    old_max = max(model.spec.max_rmse_mm, frame_floor)
+    full_block_floor = D.NOISE_RMSE_SIGMAS * _full_block_sigma_mm(segment, seg.noise)
+    old_max = max(model.spec.max_rmse_mm, full_block_floor)
     at_truth = verify.segment_fit(model, truth.T_base_object, segment.surface, D.frame_limits(
         pb.DETECT_PARAMS, seg.noise).tolerance_mm)["rmse_mm"]
     assert at_truth > old_max, "precondition: the true pose's rmse fails a full block's floor"
     # the strip's blocks hold a few pixels: a point's sigma is over twice a full block's
-    assert segment.surface_noise_gain * seg.noise.depth_mm > 2.0 * seg.noise.surface_mm
+    assert segment.surface_noise_gain * seg.noise.depth_mm > 2.0 * _full_block_sigma_mm(segment, seg.noise)
     v = D._verify(model, truth.T_base_object, pb.T_BASE_CAMERA, scene.depth, pb.CAMERA, segment, pb.DETECT_PARAMS,
                   seg.plane, seg.noise)
     assert "rmse" not in v.reason, v.reason
@@ -210,6 +221,6 @@ def test_a_full_segment_keeps_the_rmse_floor_of_its_full_blocks(holder):
 
     scene = pb.make_scene(0, "single", holder, "stereo", 0)
     seg, segment = _segment_holding(scene, holder, scene.parts[0].object_id)
-    full_blocks_floor = D.frame_limits(pb.DETECT_PARAMS, seg.noise).rmse_floor_mm
+    full_blocks_floor = D.NOISE_RMSE_SIGMAS * _full_block_sigma_mm(segment, seg.noise)
     floor = D.segment_limits(pb.DETECT_PARAMS, seg.noise, segment).rmse_floor_mm
     assert full_blocks_floor <= floor < 1.35 * full_blocks_floor, (floor, full_blocks_floor)
