@@ -420,9 +420,14 @@ def _seen_above(height: np.ndarray, tol: float) -> np.ndarray:
     3 x 3 pixels around (SEEN_ABOVE_MEDIAN_PX): a surface, not a flying pixel or a noise tail,
     which a return picked for its own height would be (an outlier to any pose that predicts belt
     there). No return counts as belt."""
-    if SEEN_ABOVE_MEDIAN_PX <= 1:
-        return height > tol
-    return ndimage.median_filter(np.nan_to_num(height, nan=0.0), SEEN_ABOVE_MEDIAN_PX, mode="nearest") > tol
+    above = np.nan_to_num(height, nan=0.0) > tol
+    k = SEEN_ABOVE_MEDIAN_PX
+    if k <= 1:
+        return above
+    # the median of k x k heights (k odd) lies above tol exactly where most of them do: a count
+    # of the pixels above, a tenth of the time of the median filter's sort (called for every fit)
+    count = ndimage.correlate(above.astype(np.uint8), np.ones((k, k), dtype=np.uint8), mode="nearest")
+    return count > (k * k) // 2
 
 
 def judge(scores: dict[str, float], noise_mm: float) -> list[str]:
