@@ -1278,15 +1278,21 @@ class _FrameMatcher:
         """Accept the part found on the work's segment (the work of what it leaves), or, the first
         time its segment holds too little of it, put the work off until the queue is empty."""
         if not work.deferred and self._seen_mostly_elsewhere(work.segment, found):
-            self.later.append(replace(work, deferred=True))
-            return []
-        whole = self._with_its_fragments(work.segment, found)
+            # the rest of it is most often in its own fragments (the segmentation cut it in
+            # several): refitted on them now, it does not wait for each of them to fail alone (time
+            # of flight, seed 2, scene 3: an L bracket in 8 segments, 5 s of a 7 s frame)
+            whole = self._with_its_fragments(work.segment, found, holding_most=True)
+            if whole is None:
+                self.later.append(replace(work, deferred=True))
+                return []
+        else:
+            whole = self._with_its_fragments(work.segment, found)
         if whole is not None:
             segment, refitted, refit_ms = whole
             return self._accept_rest(segment, refitted, refit_ms, segment.pixels)
         return self._accept_rest(work.segment, found, ms, work.segment.pixels)
 
-    def _with_its_fragments(self, segment: SceneSegment, found: Candidate
+    def _with_its_fragments(self, segment: SceneSegment, found: Candidate, holding_most: bool = False
                             ) -> tuple[SceneSegment, Candidate, dict] | None:
         """The part found on a segment that holds only some of it, fitted again from its pose on
         that segment together with the other unclaimed segments its silhouette holds most of
@@ -1298,7 +1304,10 @@ class _FrameMatcher:
         show), so a fit on one piece has only that piece's outline: structured light clutter,
         seed 2, cut two Z brackets in two, and on one piece each was accepted 1.1 and 1.3 mm
         along its web, every criterion passed (outline error 0.20-0.32 mm, coverage 0.92-0.96).
-        Refitted on both pieces from there, each came to the truth."""
+        Refitted on both pieces from there, each came to the truth.
+
+        holding_most: only where the union then holds FRAGMENT_SHARE or more of what is seen of
+        the part refitted (_seen_mostly_elsewhere)."""
         rendering = found.verdict.rendering
         if rendering is None:
             return None
@@ -1321,7 +1330,7 @@ class _FrameMatcher:
         if built:
             start = coarse.Hypothesis(found.T_base_part, found.quality, found.source)
             refitted, _, refit_ms = self._match_segment(built[0], [(found.model, start)])
-            if refitted is not None:
+            if refitted is not None and not (holding_most and self._seen_mostly_elsewhere(built[0], refitted)):
                 return built[0], refitted, refit_ms
         self.labels.ravel()[union] = saved
         return None

@@ -304,7 +304,7 @@ def _sliver_scene_outcomes(holder, wait: bool, screen: bool, refit: bool = False
         if not wait:
             mp.setattr(D._FrameMatcher, "_seen_mostly_elsewhere", lambda self, segment, found: False)
         if not refit:
-            mp.setattr(D._FrameMatcher, "_with_its_fragments", lambda *args: None)
+            mp.setattr(D._FrameMatcher, "_with_its_fragments", lambda *args, **kwargs: None)
         if not screen:
             mp.setattr(pb, "DETECT_PARAMS", replace(pb.DETECT_PARAMS, min_footprint_f1=0.0))
         _, scored, outcomes = bench_outcomes(scene, holder, 1)

@@ -169,7 +169,7 @@ def test_a_part_found_on_one_of_its_pieces_is_fitted_again_with_the_others(z_bra
                     reverse=True)
     assert shares[1] > 0.4, "precondition: the bracket is in two segments"
     with monkeypatch.context() as m:
-        m.setattr(D._FrameMatcher, "_with_its_fragments", lambda *args: None)
+        m.setattr(D._FrameMatcher, "_with_its_fragments", lambda *args, **kwargs: None)
         assert bench_outcomes(scene, z_bracket, 2)[2][7] == "accepted_wrong", "precondition: accepted off on one piece"
     assert_every_part_found_and_nothing_else(*bench_outcomes(scene, z_bracket, 2)[1:])
 
