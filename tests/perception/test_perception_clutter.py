@@ -334,6 +334,44 @@ def test_a_part_found_on_a_fragment_of_it_is_fitted_again_with_the_rest(holder):
     assert_every_part_found_and_nothing_else(scored, outcomes)
 
 
+def _segments_matched_of(holder, scene, object_id: int, seed: int, refit_first: bool):
+    """How many of the frame's top-level matches were of segments mostly of this object, and the
+    outcomes; refit_first False: a part found on a segment that holds too little of it waits for
+    the rest of the frame without first being refitted with its fragments."""
+    matched = []
+    match = D._FrameMatcher._match
+
+    def counting(self, work):
+        ids = scene.object_ids.ravel()[work.segment.pixels]
+        matched.append(np.count_nonzero(ids == object_id) > 0.5 * len(ids))
+        return match(self, work)
+
+    with_fragments = D._FrameMatcher._with_its_fragments
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(D._FrameMatcher, "_match", counting)
+        if not refit_first:
+            mp.setattr(D._FrameMatcher, "_with_its_fragments",
+                       lambda self, segment, found, holding_most=False:
+                       None if holding_most else with_fragments(self, segment, found))
+        _, scored, outcomes = bench_outcomes(scene, holder, seed)
+    return sum(matched), scored, outcomes
+
+
+def test_a_part_in_many_fragments_is_refitted_with_them_before_each_is_matched_alone(holder):
+    """Time-of-flight clutter, seed 2, scene 3: the segmentation cuts an L bracket into eight
+    segments. Found on the largest (16279 pixels) from its recentred placement, which holds less
+    than half of what is seen of it, the part used to wait for the rest of the frame, and each of
+    the seven other fragments was matched alone first and rejected (the precondition: eight or
+    more matches of its segments), 5 s of a 7 s frame. Refitted with the fragments its silhouette
+    holds most of before it waits, it is found at once, and its fragments are not matched."""
+    scene = pb.make_scene(3, "clutter", holder, "tof", 2)
+    waited, _, waited_outcomes = _segments_matched_of(holder, scene, 3, 2, refit_first=False)
+    assert waited >= 8 and waited_outcomes[3] == "success", "precondition: each fragment matched alone first"
+    matched, scored, outcomes = _segments_matched_of(holder, scene, 3, 2, refit_first=True)
+    assert matched <= 2, f"{matched} matches of the bracket's segments"
+    assert_every_part_found_and_nothing_else(scored, outcomes)
+
+
 def test_fragments_are_joined_without_the_edge_of_a_part_found_beside_them(holder):
     """Stereo clutter, seed 1, scene 26: a bracket on its side comes apart into two fragments, one
     left over beside a blank, the other cut from a distractor. Their union held 140 pixels of the
