@@ -600,3 +600,19 @@ def test_a_polish_the_returns_do_not_favour_is_not_taken(z_bracket, monkeypatch)
     assert_every_part_found_and_nothing_else(scored, outcomes)
     kept = dict(zip([t.object_id for t in scene.parts], scored["per_part"], strict=True))[4][2]
     assert kept["r_err_deg"] < 0.5, kept  # the normal fit's pose
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_seen_above_is_the_median_of_the_heights_around_each_return(seed):
+    """_seen_above counts the pixels above instead of sorting: the same as the 3 x 3 median filter
+    (no return as belt, edges repeated), on noisy heights with dropouts and strips."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(seed)
+    height = rng.normal(0.0, 3.0, (97, 131))
+    height[20:24, 10:90] += 9.0
+    height[rng.random(height.shape) < 0.1] = np.nan
+    tol = 4.5
+    median = ndimage.median_filter(np.nan_to_num(height, nan=0.0), smear.SEEN_ABOVE_MEDIAN_PX, mode="nearest") > tol
+    assert 0 < median.sum() < median.size // 4, "precondition: some returns, not most, seen above"
+    np.testing.assert_array_equal(smear._seen_above(height, tol), median)
