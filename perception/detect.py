@@ -73,6 +73,12 @@ POLISH_AGREE_MM, POLISH_AGREE_DEG = 1.5, 1.5
 # robust cost 3 sigma wide): a Z bracket on its hull face in time-of-flight clutter (seed 1, scene
 # 22) was polished from 0.09 deg off to 1.03 deg, the likelihood 22 nats against.
 POLISH_MIN_NATS = 0.0
+# Nor where its prediction explains less than this share of the returns (the smeared judgement
+# itself asks 0.90): of 169 polishes taken in time-of-flight clutter (demo parts seed 0, Z bracket
+# seed 2), all explained 0.975 or more but two, and both turned the part away from the truth: a Z
+# bracket tilted on its hull face (seed 2, scene 39) from 0.05 to 1.01 deg off at 0.900, accepted
+# wrong, and one from 0.15 to 0.32 deg at 0.937.
+POLISH_MIN_INLIER_RATIO = 0.95
 OVERSIZE_RATIO = 1.3  # a footprint beyond 1.3 x the largest model diameter cannot be one part
 UNEXPLAINED = "no model's top view explains the footprint"  # how that rejection's reason starts
 # A recentred placement is refined only where the model's top view explains the segment's
@@ -1205,6 +1211,8 @@ class _FrameMatcher:
                       f"{shift_mm:.2f} mm and {turn_deg:.2f} deg (at most {POLISH_AGREE_MM} mm and "
                       f"{POLISH_AGREE_DEG} deg)")
             return replace(best, verdict=replace(best.verdict, accepted=False, reason=reason, scores=scores))
+        if f.scores["smear_inlier_ratio"] < POLISH_MIN_INLIER_RATIO:
+            return best  # the prediction explains the part too poorly to move it
         if smear.evidence(best.model, f.T_base_part, best.T_base_part, frame, blocked, f.sigma_px).nats < POLISH_MIN_NATS:
             return best  # the returns favour the pose the polish started from
         return replace(best, T_base_part=f.T_base_part, verdict=replace(best.verdict, scores=scores))

@@ -602,6 +602,24 @@ def test_a_polish_the_returns_do_not_favour_is_not_taken(z_bracket, monkeypatch)
     assert kept["r_err_deg"] < 0.5, kept  # the normal fit's pose
 
 
+def test_a_polish_whose_prediction_explains_the_part_poorly_is_not_taken(z_bracket, monkeypatch):
+    """Time-of-flight clutter, seed 2, scene 39: a Z bracket tilted on its hull face, accepted by the
+    normal path 0.53 mm and 0.05 deg off. Its smeared prediction explains only 0.900 of the
+    returns, the truth's 0.898 (the polishes that help explain 0.975 or more), and fitted
+    through it the bracket moved 0.9 mm and turned 1 deg, within the polish's agreement and with
+    the likelihood for it (20 nats): 1.42 mm and 1.01 deg off, accepted wrong (the precondition,
+    with the judgement's own 0.90 as the bar). The normal fit's pose is kept."""
+    scene = pb.make_scene(39, "clutter", z_bracket, "tof", 2)
+    with monkeypatch.context() as m:
+        m.setattr(D, "POLISH_MIN_INLIER_RATIO", smear.MIN_INLIER_RATIO)
+        _, _, outcomes = bench_outcomes(scene, z_bracket, 2)
+        assert outcomes[3] == "accepted_wrong", f"precondition: polished off {outcomes}"
+    _, scored, outcomes = bench_outcomes(scene, z_bracket, 2)
+    assert_every_part_found_and_nothing_else(scored, outcomes)
+    kept = dict(zip([t.object_id for t in scene.parts], scored["per_part"], strict=True))[3][2]
+    assert kept["r_err_deg"] < 0.5 and kept["t_err_mm"] < 1.0, kept  # the normal fit's pose
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_seen_above_is_the_median_of_the_heights_around_each_return(seed):
     """_seen_above counts the pixels above instead of sorting: the same as the 3 x 3 median filter
