@@ -1285,16 +1285,14 @@ class _FrameMatcher:
     def _accept_or_wait(self, work: _Work, found: Candidate, ms: dict) -> list[_Work]:
         """Accept the part found on the work's segment (the work of what it leaves), or, the first
         time its segment holds too little of it, put the work off until the queue is empty."""
-        if not work.deferred and self._seen_mostly_elsewhere(work.segment, found):
-            # the rest of it is most often in its own fragments (the segmentation cut it in
-            # several): refitted on them now, it does not wait for each of them to fail alone (time
-            # of flight, seed 2, scene 3: an L bracket in 8 segments, 5 s of a 7 s frame)
-            whole = self._with_its_fragments(work.segment, found, holding_most=True)
-            if whole is None:
-                self.later.append(replace(work, deferred=True))
-                return []
-        else:
-            whole = self._with_its_fragments(work.segment, found)
+        # a part that would wait is refitted with its fragments first: the rest of it is most often
+        # in them (the segmentation cut it in several), and it does not wait for each of them to
+        # fail alone (time of flight, seed 2, scene 3: an L bracket in 8 segments, 5 s of a 7 s frame)
+        waits = not work.deferred and self._seen_mostly_elsewhere(work.segment, found)
+        whole = self._with_its_fragments(work.segment, found, holding_most=waits)
+        if whole is None and waits:
+            self.later.append(replace(work, deferred=True))
+            return []
         if whole is not None:
             segment, refitted, refit_ms = whole
             return self._accept_rest(segment, refitted, refit_ms, segment.pixels)

@@ -425,7 +425,7 @@ def _seen_above(height: np.ndarray, tol: float) -> np.ndarray:
     if k <= 1:
         return above
     # the median of k x k heights (k odd) lies above tol exactly where most of them do: a count
-    # of the pixels above, a tenth of the time of the median filter's sort (called for every fit)
+    # of the pixels above, a twelfth of the time of the median filter's sort (called for every fit)
     count = ndimage.correlate(above.astype(np.uint8), np.ones((k, k), dtype=np.uint8), mode="nearest")
     return count > (k * k) // 2
 
